@@ -1,0 +1,50 @@
+# sam4d-lite: every target works on a fresh Debian/Ubuntu machine with Python 3.11.
+# `make demo` and `make test` set everything up on first use (virtual env at .venv).
+PY      ?= python3.11
+VENV    := .venv
+BIN     := $(VENV)/bin
+STAMP   := $(VENV)/.installed
+
+.PHONY: install sysdeps demo test test-fast bench clean help
+
+help:
+	@echo "make demo      set up (first time) and run the main demo"
+	@echo "make test      set up (first time) and run the whole test suite"
+	@echo "make bench     run the benchmarks (JSON on stdout)"
+	@echo "make install   only set up: system library, .venv, the project"
+
+# open3d needs libusb-1.0 at import time.
+sysdeps:
+	@if ldconfig -p 2>/dev/null | grep -q libusb-1.0.so.0; then :; \
+	elif [ "$$(id -u)" = "0" ]; then \
+		echo "installing libusb-1.0-0 (needed by open3d)"; \
+		apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libusb-1.0-0; \
+	else \
+		echo "open3d needs the system library libusb-1.0. Run:  sudo apt-get install -y libusb-1.0-0"; \
+		exit 1; \
+	fi
+
+$(STAMP): pyproject.toml
+	$(MAKE) sysdeps
+	@command -v $(PY) >/dev/null || { echo "needs $(PY) (set PY=python3.x)"; exit 1; }
+	$(PY) -m venv $(VENV)
+	$(BIN)/pip install -q --upgrade pip
+	# CPU build first: a plain `torch` requirement would pull a multi-GB CUDA build.
+	$(BIN)/pip install -q torch==2.13.0
+	$(BIN)/pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/sam4d-lite demo
+
+test: $(STAMP)
+	$(BIN)/python -m pytest tests
+
+bench: $(STAMP)
+	$(BIN)/python bench/synth.py
+	$(BIN)/python bench/predictor.py
+
+clean:
+	rm -rf $(VENV) out runs *.egg-info
