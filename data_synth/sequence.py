@@ -112,3 +112,27 @@ class Sequence:
             if c.id == class_id:
                 return c.name
         raise KeyError(f"class_id {class_id} is not in this sequence")
+
+
+def _values_equal(a, b) -> bool:
+    """Deep equality that treats numpy arrays by dtype, shape and exact values."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        return (isinstance(a, np.ndarray) and isinstance(b, np.ndarray) and a.dtype == b.dtype
+                and a.shape == b.shape and bool(np.array_equal(a, b)))
+    if isinstance(a, dict) and isinstance(b, dict):
+        return list(a) == list(b) and all(_values_equal(a[k], b[k]) for k in a)
+    if isinstance(a, (list, tuple)) and isinstance(b, (list, tuple)):
+        return type(a) is type(b) and len(a) == len(b) and all(_values_equal(x, y) for x, y in zip(a, b))
+    if hasattr(a, "__dataclass_fields__") and type(a) is type(b):
+        return all(_values_equal(getattr(a, f), getattr(b, f)) for f in a.__dataclass_fields__)
+    return bool(a == b)
+
+
+def sequences_equal(a: Sequence, b: Sequence) -> bool:
+    """True when two sequences hold the same tables and bit-identical frame arrays."""
+    return _values_equal(a, b)
+
+
+# Dataclass ``==`` would compare arrays elementwise and fail; compare them exactly instead.
+for _cls in (CameraInfo, Frame, Sequence):
+    _cls.__eq__ = _values_equal  # type: ignore[method-assign]

@@ -1,0 +1,54 @@
+"""Named, fixed splits of seeds, so that every experiment in the kit uses the same data.
+
+``train``/``val``/``test`` use the default preset; ``test-nuscenes`` is a held-out set of the
+``nuscenes-like`` preset for zero-shot generalisation. Seed ranges do not overlap, so no street
+appears in two splits. Change nothing here without bumping ``SPLITS_VERSION``: published
+numbers refer to these lists.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .config import SceneConfig
+
+SPLITS_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Split:
+    """A named list of seeds with the preset and frame count its sequences are made with."""
+
+    name: str
+    seeds: tuple[int, ...]
+    preset: str = "default"
+    num_frames: int = 20
+
+    def configs(self, **overrides) -> list[SceneConfig]:
+        """One ``SceneConfig`` per seed (``overrides`` e.g. ``cameras=CAMERA_NAMES``)."""
+        kw = {"num_frames": self.num_frames, **overrides}
+        return [SceneConfig.from_preset(self.preset, seed=s, **kw) for s in self.seeds]
+
+
+SPLITS: dict[str, Split] = {
+    "train": Split("train", tuple(range(1000, 1048))),
+    "val": Split("val", tuple(range(2000, 2008))),
+    "test": Split("test", tuple(range(3000, 3016))),
+    "test-nuscenes": Split("test-nuscenes", tuple(range(4000, 4016)), preset="nuscenes-like"),
+}
+
+
+def get_split(name: str) -> Split:
+    if name not in SPLITS:
+        raise ValueError(f"split: unknown split {name!r}; choose from {sorted(SPLITS)}")
+    return SPLITS[name]
+
+
+def split_seeds(name: str) -> tuple[int, ...]:
+    """The fixed seeds of split ``name``."""
+    return get_split(name).seeds
+
+
+def split_configs(name: str, **overrides) -> list[SceneConfig]:
+    """The configs of split ``name``, one per seed."""
+    return get_split(name).configs(**overrides)

@@ -1,0 +1,67 @@
+"""Checkpoints: the model's config and weights in one file, written atomically.
+
+A checkpoint is a ``torch.save`` dict with ``config`` (``SAM4DConfig`` as a plain dict, so the
+file rebuilds its own model), ``model`` (state dict) and, for training checkpoints, the
+optimizer, scheduler, step and RNG states that ``--resume`` needs. Writing goes to a temporary
+file in the same folder followed by ``os.replace``, so an interrupted write never leaves a
+half-written checkpoint behind.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+from .model import SAM4DConfig, SAM4DLite
+
+
+def atomic_torch_save(obj, path: str | Path) -> None:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def config_from_dict(d: dict) -> SAM4DConfig:
+    known = SAM4DConfig.__dataclass_fields__
+    unknown = sorted(set(d) - set(known))
+    if unknown:
+        raise ValueError(f"checkpoint config has unknown fields {unknown}; was it written by a newer sam4d-lite?")
+    return SAM4DConfig(**d)
+
+
+def save_model(path: str | Path, model: SAM4DLite, **extra) -> None:
+    """Weights-only checkpoint (what ships in the package), with optional metadata."""
+    state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    atomic_torch_save({"config": model.config.to_dict(), "model": state, **extra}, path)
+
+
+def load_checkpoint(path: str | Path) -> dict:
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(
+            f"checkpoint {path} not found; train one with `python -m sam4d_lite.train --out DIR` "
+            f"or pass --checkpoint")
+    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    if not isinstance(ckpt, dict) or "config" not in ckpt or "model" not in ckpt:
+        raise ValueError(f"{path} is not a sam4d-lite checkpoint (expected keys 'config' and 'model')")
+    return ckpt
+
+
+def load_model(path: str | Path, device: str | torch.device = "cpu") -> SAM4DLite:
+    ckpt = load_checkpoint(path)
+    model = SAM4DLite(config_from_dict(ckpt["config"]))
+    model.load_state_dict(ckpt["model"])
+    return model.to(device).eval()

@@ -1,0 +1,388 @@
+"""The paper's evaluation protocols on any folder of sequences (Sec. 6, Tables 1-2 and 4-6).
+
+    python -m sam4d_lite.evaluate --data DIR --protocol semi --json out.json
+    python -m sam4d_lite.evaluate --data DIR --protocol cross-modal --checkpoint CKPT
+    python -m sam4d_lite.evaluate --data DIR --protocol semi --variant sam2-project --checkpoint-camera CKPT
+
+DIR is one sequence folder or a folder of them (``data_synth`` format); ``--split test --frames N``
+generates the named split instead. Output: the table as markdown, with the paper's Waymo figures
+beside ours, and every figure in the JSON, whose rows carry the keys ``prompt``,
+``prompt_modality``, ``image_miou``, ``image_jf``, ``image_nmp``, ``lidar_miou``, ``lidar_nmp``.
+
+Object selection (supp. C.1): objects seen in at least one frame by both the FRONT camera (>=
+``min_pixels``) and the LiDAR (>= ``min_points``), excluding the ground classes (road, lane
+marking, sidewalk, curb, terrain), whose pseudo-labels the paper also leaves out.
+
+Simulated clicks are deterministic: the first click is the point deepest inside the object
+(image: largest distance to the mask border; LiDAR: the object's point nearest to its median),
+and each further click is placed the same way in the largest error of the modality doing worse
+(positive in a missed region, negative on a false positive), as SAM's evaluation does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .metrics import StreamScores, iou
+
+GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
+PROMPTS = ("1-click", "3-click", "5-click", "box", "mask")
+
+# The paper's Waymo figures (Tables 1, 2, 4, 6), shown beside ours.
+PAPER = {
+    ("cross-modal", "1-click", "img"): dict(image_miou=68.0, lidar_miou=42.3),
+    ("cross-modal", "3-click", "img"): dict(image_miou=73.6, lidar_miou=53.1),
+    ("cross-modal", "box", "img"): dict(image_miou=74.7, lidar_miou=47.0),
+    ("cross-modal", "1-click", "pts"): dict(image_miou=49.6, lidar_miou=58.8),
+    ("cross-modal", "3-click", "pts"): dict(image_miou=64.2, lidar_miou=68.4),
+    ("cross-modal", "box", "pts"): dict(image_miou=46.0, lidar_miou=63.9),
+    ("semi", "1-click"): dict(image_miou=61.4, image_jf=72.2, image_nmp=398, lidar_miou=50.1, lidar_nmp=784),
+    ("semi", "3-click"): dict(image_miou=65.6, image_jf=76.3, image_nmp=327, lidar_miou=52.8, lidar_nmp=711),
+    ("semi", "5-click"): dict(image_miou=67.1, image_jf=77.7, image_nmp=315, lidar_miou=52.6, lidar_nmp=702),
+    ("semi", "box"): dict(image_miou=64.5, image_jf=75.4, image_nmp=347, lidar_miou=51.3, lidar_nmp=762),
+    ("semi", "mask"): dict(image_miou=69.8, image_jf=80.1, image_nmp=280, lidar_miou=55.7, lidar_nmp=582),
+    ("variant", "sam4d"): dict(image_miou=69.8, image_jf=80.1, image_nmp=280, lidar_miou=55.7, lidar_nmp=582),
+    ("variant", "camera-only"): dict(image_miou=68.6, image_jf=80.4, image_nmp=301),
+    ("variant", "lidar-only"): dict(lidar_miou=47.0, lidar_nmp=799),
+    ("variant", "sam2-project"): dict(image_miou=68.2, image_jf=79.7, image_nmp=383, lidar_miou=32.0),
+    ("variant", "no-ego"): dict(image_miou=69.7, image_jf=80.3, image_nmp=298, lidar_miou=52.2, lidar_nmp=746),
+}
+KEYS = ("image_miou", "image_jf", "image_nmp", "lidar_miou", "lidar_nmp")
+
+
+# ---------------------------------------------------------------------------------- objects & clicks
+
+
+@dataclass
+class EvalObject:
+    obj_id: int
+    first_frame: int  # first frame where it is seen in any modality
+    first_modalities: tuple[str, ...]  # the modalities it is seen in there
+    best_frame: int  # the frame where it is seen by both, largest in the image (Table 1)
+
+
+def truth(seq, t: int, camera: str, oid: int) -> dict[str, np.ndarray]:
+    fr = seq.frames[t]
+    return {"img": fr.instance_maps[camera] == oid, "pts": fr.point_instance == oid}
+
+
+def select_objects(seq, camera: str = "FRONT", min_pixels: int = 100, min_points: int = 20,
+                   max_objects: int | None = None) -> list[EvalObject]:
+    """Supp. C.1's selection: seen by the camera and the LiDAR in at least one frame."""
+    ground = {c.id for c in seq.classes if c.name in GROUND_CLASSES}
+    out = []
+    for info in seq.instances:
+        if info.class_id in ground:
+            continue
+        px = np.array([int((f.instance_maps[camera] == info.id).sum()) for f in seq.frames])
+        pt = np.array([int((f.point_instance == info.id).sum()) for f in seq.frames])
+        both = (px >= min_pixels) & (pt >= min_points)
+        if not both.any():
+            continue
+        seen = (px >= min_pixels) | (pt >= min_points)
+        first = int(np.argmax(seen))
+        mods = tuple(m for m, ok in (("img", px[first] >= min_pixels), ("pts", pt[first] >= min_points)) if ok)
+        best = int(np.argmax(np.where(both, px, -1)))
+        out.append(EvalObject(info.id, first, mods, best))
+    out.sort(key=lambda o: o.obj_id)
+    return out[:max_objects] if max_objects else out
+
+
+def deepest_pixel(mask: np.ndarray) -> tuple[float, float]:
+    import cv2
+
+    dist = cv2.distanceTransform(np.pad(mask.astype(np.uint8), 1), cv2.DIST_L2, 3)[1:-1, 1:-1]
+    v, u = np.unravel_index(np.argmax(dist), dist.shape)
+    return float(u), float(v)  # integer pixel centres
+
+
+def central_point(points: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    p = points[mask]
+    return p[np.argmin(np.linalg.norm(p - np.median(p, axis=0), axis=1))]
+
+
+def first_click(seq, t: int, m: str, gt: np.ndarray):
+    if m == "img":
+        return np.array([deepest_pixel(gt)]), np.array([1])
+    return central_point(seq.frames[t].points, gt)[None], np.array([1])
+
+
+def corrective_click(seq, t: int, m: str, gt: np.ndarray, pred: np.ndarray):
+    """A click in the larger error region of ``pred`` vs ``gt``, at its deepest point."""
+    fn, fp = gt & ~pred, pred & ~gt
+    if not fn.any() and not fp.any():
+        return None
+    region, label = (fn, 1) if fn.sum() >= fp.sum() else (fp, 0)
+    if m == "img":
+        import cv2
+
+        n, lab = cv2.connectedComponents(region.astype(np.uint8))
+        if n > 2:  # the largest connected error, as SAM's click simulator
+            sizes = np.bincount(lab.ravel())[1:]
+            region = lab == (1 + int(np.argmax(sizes)))
+        return np.array([deepest_pixel(region)]), np.array([label])
+    return central_point(seq.frames[t].points, region)[None], np.array([label])
+
+
+def box_of(seq, t: int, m: str, gt: np.ndarray):
+    if m == "img":
+        ys, xs = np.nonzero(gt)
+        return np.array([xs.min(), ys.min(), xs.max(), ys.max()], dtype=np.float64)
+    xy = seq.frames[t].points[gt, :2]
+    return np.stack([xy.min(0), xy.max(0)]).astype(np.float64)
+
+
+# ---------------------------------------------------------------------------------- prompting
+
+
+def prompt_object(predictor, state, seq, obj: EvalObject, t: int, kind: str, modalities, camera: str):
+    """Apply a prompt of ``kind`` for one object on frame t in ``modalities`` (one or both);
+    returns the final logits of that frame. Multi-click prompts add corrective clicks to the
+    modality doing worse (Table 1's rule)."""
+    gts = truth(seq, t, camera, obj.obj_id)
+    out = None
+    if kind == "mask":
+        for m in modalities:
+            _, ids, out = predictor.add_new_mask(state, t, obj.obj_id, gts[m], modality=m)
+        return ids, out
+    if kind == "box":
+        for m in modalities:
+            _, ids, out = predictor.add_new_points_or_box(state, t, obj.obj_id, box=box_of(seq, t, m, gts[m]),
+                                                          modality=m, clear_old_points=False)
+        return ids, out
+    n_clicks = int(kind.split("-")[0])
+    for m in modalities:
+        pts, lab = first_click(seq, t, m, gts[m])
+        _, ids, out = predictor.add_new_points_or_box(state, t, obj.obj_id, points=pts, labels=lab, modality=m,
+                                                      clear_old_points=False)
+    for _ in range(n_clicks - 1):
+        row = ids.index(obj.obj_id)
+        scores = {m: iou(out[m][row].numpy() > 0, gts[m]) for m in predictor.modalities if gts[m].any()}
+        if not scores:
+            break
+        worst = min(scores, key=scores.get)
+        click = corrective_click(seq, t, worst, gts[worst], out[worst][row].numpy() > 0)
+        if click is None:
+            break
+        _, ids, out = predictor.add_new_points_or_box(state, t, obj.obj_id, points=click[0], labels=click[1],
+                                                      modality=worst, clear_old_points=False)
+    return ids, out
+
+
+# ---------------------------------------------------------------------------------- protocols
+
+
+def run_cross_modal(predictor, seqs, camera, kinds=("1-click", "3-click", "box"), progress=True) -> list[dict]:
+    """Table 1: a prompt in one modality on one frame; IoU in both modalities on that frame."""
+    from tqdm import tqdm
+
+    rows = []
+    for pm in [m for m in ("img", "pts") if m in predictor.modalities]:
+        for kind in kinds:
+            ious = {"img": [], "pts": []}
+            for seq, objs in tqdm(seqs, desc=f"cross-modal {pm} {kind}", disable=not progress, leave=False):
+                state = predictor.init_state(seq, camera=camera)
+                for obj in objs:
+                    predictor.reset_state(state)
+                    t = obj.best_frame
+                    ids, out = prompt_object(predictor, state, seq, obj, t, kind, (pm,), camera)
+                    gts = truth(seq, t, camera, obj.obj_id)
+                    for m in predictor.modalities:
+                        ious[m].append(iou(out[m][ids.index(obj.obj_id)].numpy() > 0, gts[m]))
+            rows.append(dict(prompt=kind, prompt_modality=pm,
+                             image_miou=_pct(ious["img"]) if "img" in predictor.modalities else None,
+                             image_jf=None, image_nmp=None,
+                             lidar_miou=_pct(ious["pts"]) if "pts" in predictor.modalities else None,
+                             lidar_nmp=None))
+    return rows
+
+
+def _pct(x):
+    return round(100 * float(np.mean(x)), 2) if len(x) else None
+
+
+def semi_scores(predictor, seqs, camera, kind: str, project_from=None, progress=True) -> StreamScores:
+    """Table 2: first-frame prompts only, then propagation over the whole sequence.
+
+    ``project_from``: for SAM2+Project (Table 4), the image masks are carried to the LiDAR points
+    that project into them instead of predicted in 3D.
+    """
+    from tqdm import tqdm
+
+    scores = StreamScores()
+    for si, (seq, objs) in enumerate(tqdm(seqs, desc=f"semi {kind}", disable=not progress, leave=False)):
+        state = predictor.init_state(seq, camera=camera)
+        prompted = {}
+        for obj in objs:
+            mods = tuple(m for m in obj.first_modalities if m in predictor.modalities)
+            if not mods:  # seen first only by a modality this model lacks: prompt where it can see it
+                mods = predictor.modalities[:1]
+            prompt_object(predictor, state, seq, obj, obj.first_frame, kind, mods, camera)
+            prompted[obj.obj_id] = obj.first_frame
+        for t, ids, out in predictor.propagate_in_video(state):
+            fr = seq.frames[t]
+            for row, oid in enumerate(ids):
+                if t <= prompted[oid]:
+                    continue  # DAVIS scores frames after the prompted one
+                if "img" in out:
+                    scores.add((si, oid), t, "img", out["img"][row].numpy() > 0, fr.instance_maps[camera] == oid)
+                pts_pred = None
+                if project_from is not None:
+                    pts_pred = project_from(seq, t, camera, out["img"][row].numpy() > 0)
+                elif "pts" in out:
+                    pts_pred = out["pts"][row].numpy() > 0
+                if pts_pred is not None:
+                    scores.add((si, oid), t, "pts", pts_pred, fr.point_instance == oid)
+    return scores
+
+
+def project_image_mask(seq, t: int, camera: str, mask: np.ndarray) -> np.ndarray:
+    """SAM2+Project: a LiDAR point is in the object if it projects into the image mask."""
+    from .geometry import project
+
+    fr, cam = seq.frames[t], seq.cameras[camera]
+    uv, z = project(fr.points.astype(np.float64), cam.K, cam.camera_to_lidar)
+    uv, z = np.asarray(uv), np.asarray(z)
+    u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    ok = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    out = np.zeros(len(fr.points), bool)
+    out[ok] = mask[v[ok], u[ok]]
+    return out
+
+
+def run_semi(predictor, seqs, camera, kinds=PROMPTS, progress=True, project=False) -> list[dict]:
+    rows = []
+    for kind in kinds:
+        s = semi_scores(predictor, seqs, camera, kind, project_from=project_image_mask if project else None,
+                        progress=progress).summary()
+        rows.append(dict(prompt=kind, prompt_modality="both", **{k: s[k] for k in KEYS}))
+    return rows
+
+
+# ---------------------------------------------------------------------------------- tables
+
+
+def _fmt(v, nd=1):
+    return "-" if v is None else (f"{v:.{nd}f}" if isinstance(v, float) else str(v))
+
+
+def markdown_table(protocol: str, rows: list[dict], variant: str) -> str:
+    if protocol == "cross-modal":
+        lines = ["| prompt modality | prompt | image mIoU (%) | LiDAR mIoU (%) | paper image | paper LiDAR |",
+                 "|---|---|---|---|---|---|"]
+        for r in rows:
+            p = PAPER.get(("cross-modal", r["prompt"], r["prompt_modality"]), {})
+            lines.append(f"| {r['prompt_modality']} | {r['prompt']} | {_fmt(r['image_miou'])} | {_fmt(r['lidar_miou'])}"
+                         f" | {_fmt(p.get('image_miou'))} | {_fmt(p.get('lidar_miou'))} |")
+        return "\n".join(lines)
+    lines = [f"| {'variant' if protocol == 'variant' else 'prompt'} | image mIoU | image J&F | image NMP | LiDAR mIoU | LiDAR NMP |"
+             " paper (mIoU img / J&F / NMP / mIoU LiDAR / NMP) |", "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        key = ("variant", r.get("variant", variant)) if protocol == "variant" else ("semi", r["prompt"])
+        p = PAPER.get(key, {})
+        name = r.get("variant", variant) if protocol == "variant" else r["prompt"]
+        lines.append(f"| {name} | " + " | ".join(_fmt(r[k]) for k in KEYS) + " | "
+                     + " / ".join(_fmt(p.get(k)) for k in KEYS) + " |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------- CLI
+
+
+def load_sequences(data: str | None, split: str | None, frames: int, max_sequences: int | None,
+                   progress: bool = True):
+    from data_synth import SceneConfig, generate_sequence, load_sequence
+
+    if data:
+        root = Path(data)
+        if not root.exists():
+            raise ValueError(f"--data {data}: no such folder")
+        dirs = [root] if (root / "meta.json").is_file() else sorted(p for p in root.iterdir() if (p / "meta.json").is_file())
+        if not dirs:
+            raise ValueError(f"--data {data}: no sequence folders (with meta.json) found")
+        dirs = dirs[:max_sequences] if max_sequences else dirs
+        return [load_sequence(d) for d in dirs]
+    from data_synth.splits import split_seeds
+
+    seeds = split_seeds(split or "test")[: max_sequences or 8]
+    from tqdm import tqdm
+
+    return [generate_sequence(SceneConfig(seed=s, num_frames=frames))
+            for s in tqdm(seeds, desc=f"generating {split or 'test'} split", disable=not progress)]
+
+
+def build_predictor(checkpoint: str | None, variant: str, device: str):
+    from .checkpoint import load_checkpoint
+    from .model import SAM4DLite
+    from .checkpoint import config_from_dict
+    from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
+
+    ckpt = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT)
+    cfg = config_from_dict(ckpt["config"])
+    if variant == "no-ego":  # the same weights with ego-motion switched off (Table 6 ablation at test time)
+        cfg.use_ego_motion = False
+    model = SAM4DLite(cfg)
+    model.load_state_dict(ckpt["model"])
+    return SAM4DPredictor(model, device=device)
+
+
+def evaluate(args) -> dict:
+    torch.set_num_threads(max(1, torch.get_num_threads()))
+    seqs_raw = load_sequences(args.data, args.split, args.frames, args.max_sequences, progress=not args.quiet)
+    seqs = [(s, select_objects(s, args.camera, args.min_pixels, args.min_points, args.max_objects)) for s in seqs_raw]
+    n_obj = sum(len(o) for _, o in seqs)
+    predictor = build_predictor(args.checkpoint, args.variant, args.device)
+    if args.variant in ("camera-only",) and predictor.modalities != ("img",):
+        raise ValueError("--variant camera-only needs a camera-only checkpoint (train with --variant camera-only)")
+    if args.variant in ("lidar-only",) and predictor.modalities != ("pts",):
+        raise ValueError("--variant lidar-only needs a LiDAR-only checkpoint (train with --variant lidar-only)")
+    kinds = args.prompts or (("1-click", "3-click", "box") if args.protocol == "cross-modal" else PROMPTS)
+    if args.protocol == "cross-modal":
+        rows = run_cross_modal(predictor, seqs, args.camera, kinds, progress=not args.quiet)
+    elif args.protocol == "semi":
+        rows = run_semi(predictor, seqs, args.camera, kinds, progress=not args.quiet,
+                        project=args.variant == "sam2-project")
+    else:
+        raise ValueError(f"--protocol {args.protocol!r} is not implemented yet; use cross-modal or semi")
+    for r in rows:
+        r["variant"] = args.variant
+    return {"protocol": args.protocol, "variant": args.variant, "checkpoint": str(args.checkpoint or "shipped"),
+            "num_sequences": len(seqs), "num_objects": n_obj, "rows": rows}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m sam4d_lite.evaluate", description=__doc__.split("\n")[0])
+    p.add_argument("--data", help="a sequence folder or a folder of them")
+    p.add_argument("--split", default=None, help="generate this split instead of --data (default test)")
+    p.add_argument("--frames", type=int, default=40, help="frames per generated sequence")
+    p.add_argument("--max-sequences", type=int, default=None)
+    p.add_argument("--max-objects", type=int, default=None, help="per sequence")
+    p.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
+    p.add_argument("--protocol", default="semi", choices=["cross-modal", "semi", "offline", "online"])
+    p.add_argument("--variant", default="sam4d", choices=["sam4d", "camera-only", "lidar-only", "no-ego", "sam2-project"])
+    p.add_argument("--prompts", nargs="+", choices=PROMPTS, default=None)
+    p.add_argument("--camera", default="FRONT")
+    p.add_argument("--min-pixels", type=int, default=100)
+    p.add_argument("--min-points", type=int, default=20)
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--json", help="write every figure here")
+    p.add_argument("--quiet", action="store_true")
+    a = p.parse_args(argv)
+    res = evaluate(a)
+    print(f"\n{a.protocol} — variant {a.variant}, {res['num_objects']} objects in {res['num_sequences']} sequences\n")
+    print(markdown_table(a.protocol, res["rows"], a.variant))
+    if a.json:
+        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(a.json).write_text(json.dumps(res, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,345 @@
+"""The interactive predictor: SAM2's API, for camera and LiDAR streams (paper Sec. 3, the PMS task).
+
+    predictor = SAM4DPredictor.from_checkpoint()          # the shipped checkpoint
+    state = predictor.init_state(sequence)                 # a generated or loaded sequence
+    predictor.add_new_points_or_box(state, frame_idx=0, obj_id=1, points=[[120, 140]], labels=[1])
+    for frame_idx, obj_ids, logits in predictor.propagate_in_video(state):
+        logits["img"]  # (n_obj, H, W) camera-pixel logits
+        logits["pts"]  # (n_obj, N) per-LiDAR-point logits
+
+Prompts come in either modality (``modality="img"``: pixels of the camera image; ``"pts"``: metres
+in the LiDAR frame, a box as two bird's-eye-view corners) and always return masks in every
+modality. Both modalities of one object on one frame are given by two calls (the second call's
+``clear_old_points`` only clears prompts of its own modality). An object not visible in a
+modality on a frame gets a low object score there and its logits are set to ``NO_OBJ_LOGIT``.
+
+The state is a typed ``InferenceState`` (SAM2's ``inference_state`` is a dict of some twenty
+untyped keys). The encoders run once per frame; their features are cached (LRU).
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from . import geometry
+from .memory import MemoryBank
+from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels
+from .prompts import ModalityPrompt, ObjectPrompt, check_modality
+
+DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "sam4d_lite.pt"
+
+
+@dataclass
+class FrameResult:
+    """One object's prediction on one frame: stride-4 image logits (4h, 4w), per-point logits
+    (N,), both float16 to keep long sequences small, and the object score logit per modality."""
+
+    logits: dict[str, torch.Tensor]
+    object_score: dict[str, float]
+    is_prompted: bool
+
+
+@dataclass
+class ObjectState:
+    """Everything the predictor knows of one object: its prompts per frame, memory and results."""
+
+    obj_id: int
+    bank: MemoryBank
+    prompts: dict[int, ObjectPrompt] = field(default_factory=dict)
+    results: dict[int, FrameResult] = field(default_factory=dict)
+
+    def first_prompted(self) -> int | None:
+        return min(self.prompts) if self.prompts else None
+
+
+@dataclass
+class InferenceState:
+    """The predictor's state for one sequence."""
+
+    sequence: object
+    camera: str
+    num_frames: int
+    objects: "OrderedDict[int, ObjectState]" = field(default_factory=OrderedDict)
+    features: "OrderedDict[int, FrameFeatures]" = field(default_factory=OrderedDict)
+    cache_size: int = 8
+
+    @property
+    def obj_ids(self) -> list[int]:
+        return list(self.objects)
+
+
+def _as_float_array(x, name: str, last_dim: tuple[int, ...]) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None]
+    if a.ndim != 2 or a.shape[1] not in last_dim:
+        raise ValueError(f"`{name}` must have shape (P, {' or '.join(map(str, last_dim))}), got {np.shape(x)}")
+    if not np.isfinite(a).all():
+        raise ValueError(f"`{name}` contains NaN or infinite coordinates")
+    return a
+
+
+class SAM4DPredictor:
+    """Interactive promptable segmentation over a camera + LiDAR sequence.
+
+    Arguments:
+      model: a ``SAM4DLite``.
+      device: where to run it ("cpu" or "cuda").
+    """
+
+    def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu"):
+        self.device = torch.device(device)
+        self.model = model.to(self.device).eval()
+        self.modalities = model.modalities
+
+    @classmethod
+    def from_checkpoint(cls, path: str | Path | None = None, device: str = "cpu") -> "SAM4DPredictor":
+        """Load a checkpoint written by ``sam4d_lite.train`` (the shipped one when ``path`` is None)."""
+        from .checkpoint import load_model
+
+        return cls(load_model(path or DEFAULT_CHECKPOINT, device=device), device=device)
+
+    # ------------------------------------------------------------------------------ state
+    def init_state(self, sequence, camera: str = "FRONT", cache_size: int = 8) -> InferenceState:
+        if "img" in self.modalities and camera not in sequence.cameras:
+            raise ValueError(f"camera must be one of {list(sequence.cameras)}, got {camera!r}")
+        if sequence.num_frames == 0:
+            raise ValueError("sequence has no frames")
+        for f in sequence.frames:
+            geometry.check_rigid(f.lidar_to_world, f"frames[{f.index}].lidar_to_world")
+            if len(f.points) == 0:
+                raise ValueError(f"frames[{f.index}].points is an empty point cloud")
+        if "img" in self.modalities:
+            geometry.check_rigid(sequence.cameras[camera].camera_to_lidar, f"cameras[{camera!r}].camera_to_lidar")
+        return InferenceState(sequence=sequence, camera=camera, num_frames=sequence.num_frames, cache_size=cache_size)
+
+    def reset_state(self, state: InferenceState) -> None:
+        """Forget every object, prompt and result (the frame features stay cached)."""
+        state.objects.clear()
+
+    def remove_object(self, state: InferenceState, obj_id: int) -> None:
+        if obj_id not in state.objects:
+            raise ValueError(f"obj_id {obj_id} is not tracked; tracked: {state.obj_ids}")
+        del state.objects[obj_id]
+
+    @torch.inference_mode()
+    def frame_features(self, state: InferenceState, frame_idx: int) -> FrameFeatures:
+        """The encoders' output for a frame, computed once and kept in an LRU cache."""
+        self._check_frame(state, frame_idx)
+        if frame_idx in state.features:
+            state.features.move_to_end(frame_idx)
+            return state.features[frame_idx]
+        feats = self.model.encode_frame(FrameInput.from_sequence(state.sequence, frame_idx, state.camera))
+        state.features[frame_idx] = feats
+        while len(state.features) > state.cache_size:
+            state.features.popitem(last=False)
+        return feats
+
+    # ------------------------------------------------------------------------------ prompts
+    def _check_frame(self, state: InferenceState, frame_idx: int) -> None:
+        if not isinstance(frame_idx, (int, np.integer)) or not 0 <= frame_idx < state.num_frames:
+            raise ValueError(f"frame_idx must be an int in [0, {state.num_frames - 1}], got {frame_idx!r}")
+
+    def _object(self, state: InferenceState, obj_id: int) -> ObjectState:
+        if obj_id not in state.objects:
+            cfg = self.model.config
+            state.objects[obj_id] = ObjectState(obj_id, MemoryBank(max_unprompted=cfg.max_unprompted,
+                                                                   max_prompted=cfg.max_prompted))
+        return state.objects[obj_id]
+
+    def _to_model_pixels(self, uv: np.ndarray, state: InferenceState, name: str) -> torch.Tensor:
+        cam = state.sequence.cameras[state.camera]
+        W, H = cam.width, cam.height
+        if (uv[:, 0] < -0.5).any() or (uv[:, 0] > W - 0.5).any() or (uv[:, 1] < -0.5).any() or (uv[:, 1] > H - 0.5).any():
+            raise ValueError(f"`{name}` has pixels outside the {W}x{H} {state.camera} image: {uv.tolist()}")
+        S = self.model.config.image_size
+        return camera_to_model_pixels(torch.tensor(uv, dtype=torch.float32), S / W, S / H)
+
+    def add_new_points_or_box(self, state: InferenceState, frame_idx: int, obj_id: int, points=None, labels=None,
+                              box=None, modality: str = "img", clear_old_points: bool = True):
+        """Add clicks and/or a box for one object on one frame and segment that frame.
+
+        ``points``: (P, 2) pixels for img, (P, 3) metres for pts; ``labels``: (P,) 1 positive, 0
+        negative; ``box``: img ``[x_min, y_min, x_max, y_max]`` pixels, pts two BEV corners
+        ``[[x_min, y_min], [x_max, y_max]]`` metres. Returns ``(frame_idx, obj_ids, logits)`` for
+        every object on that frame, like SAM2.
+        """
+        check_modality(modality)
+        if modality not in self.modalities:
+            raise ValueError(f"modality {modality!r} is not handled by this model (it has {self.modalities})")
+        self._check_frame(state, frame_idx)
+        if points is None and box is None:
+            raise ValueError("give `points` (with `labels`) or `box`")
+        mp = ModalityPrompt()
+        if points is not None:
+            pts = _as_float_array(points, "points", (2,) if modality == "img" else (3,))
+            if labels is None:
+                raise ValueError("`labels` is required with `points`")
+            lab = np.asarray(labels).reshape(-1)
+            if lab.shape[0] != pts.shape[0]:
+                raise ValueError(f"`labels` must have one entry per point ({pts.shape[0]}), got {lab.shape[0]}")
+            if not np.isin(lab, (0, 1)).all():
+                raise ValueError(f"`labels` must be 0 (negative) or 1 (positive), got {np.unique(lab).tolist()}")
+            mp.points = self._to_model_pixels(pts, state, "points") if modality == "img" else torch.tensor(pts, dtype=torch.float32)
+            mp.labels = torch.as_tensor(lab, dtype=torch.long)
+        if box is not None:
+            b = _as_float_array(np.asarray(box, dtype=np.float64).reshape(2, 2), "box", (2,))
+            if (b[1] < b[0]).any():
+                raise ValueError(f"`box` corners are swapped: expected [[x_min, y_min], [x_max, y_max]], got {b.tolist()}")
+            mp.box = self._to_model_pixels(b, state, "box") if modality == "img" else torch.tensor(b, dtype=torch.float32)
+        obj = self._object(state, obj_id)
+        prompt = obj.prompts.get(frame_idx) or ObjectPrompt()
+        old = prompt.by_modality.get(modality)
+        if not clear_old_points and old is not None and old.points is not None:
+            if mp.points is not None:
+                mp.points, mp.labels = torch.cat([old.points, mp.points]), torch.cat([old.labels, mp.labels])
+            else:
+                mp.points, mp.labels = old.points, old.labels
+            mp.box = mp.box if mp.box is not None else old.box
+        prompt.by_modality[modality] = mp
+        obj.prompts[frame_idx] = prompt
+        return self._segment_prompted(state, frame_idx, obj, refine=not clear_old_points)
+
+    def add_new_mask(self, state: InferenceState, frame_idx: int, obj_id: int, mask, modality: str = "img"):
+        """Add a mask prompt: (H, W) bool for img (camera pixels), (N,) bool per point for pts.
+        As in SAM2, the given mask is kept as that modality's output on this frame."""
+        check_modality(modality)
+        self._check_frame(state, frame_idx)
+        m = torch.as_tensor(np.asarray(mask)).float()
+        fr = state.sequence.frames[frame_idx]
+        if modality == "img":
+            cam = state.sequence.cameras[state.camera]
+            if tuple(m.shape) != (cam.height, cam.width):
+                raise ValueError(f"`mask` must be ({cam.height}, {cam.width}) for img, got {tuple(m.shape)}")
+            S = self.model.config.image_size
+            m = F.interpolate(m[None, None], size=(S, S), mode="bilinear", align_corners=False)[0, 0]
+        elif tuple(m.shape) != (len(fr.points),):
+            raise ValueError(f"`mask` must be ({len(fr.points)},) for pts, got {tuple(m.shape)}")
+        obj = self._object(state, obj_id)
+        prompt = obj.prompts.get(frame_idx) or ObjectPrompt()
+        prompt.by_modality[modality] = ModalityPrompt(mask=m)
+        obj.prompts[frame_idx] = prompt
+        return self._segment_prompted(state, frame_idx, obj, refine=False)
+
+    @torch.inference_mode()
+    def _segment_prompted(self, state: InferenceState, frame_idx: int, obj: ObjectState, refine: bool):
+        frame = self.frame_features(state, frame_idx)
+        prompt = obj.prompts[frame_idx]
+        # The decoder's prompt for this call: the stored prompt, plus (for a correction click) the
+        # previous logits of this frame as a dense prompt, as SAM does. Not stored: the next click
+        # must see the newest logits, not these.
+        call = ObjectPrompt({m: ModalityPrompt(p.points, p.labels, p.box, p.mask) for m, p in prompt.by_modality.items()})
+        if refine and frame_idx in obj.results:
+            prev = obj.results[frame_idx].logits
+            for m, mp in call.by_modality.items():
+                if mp.mask is None and (mp.points is not None or mp.box is not None):
+                    mp.mask = self._prev_mask_prompt(m, prev[m].float().to(self.device), frame)
+        out = self.model.track_step(frame, [call], [obj.bank.select(frame_idx)], multimask=self._multimask(prompt))
+        override = {}
+        for m in self.modalities:  # a mask prompt is the output, as SAM2 does
+            mp = prompt.by_modality.get(m)
+            if mp is not None and mp.mask is not None and mp.points is None and mp.box is None:
+                override[m] = self._mask_to_logits(m, mp.mask, frame)[None]
+        for m, v in override.items():
+            out.masks[m] = v
+            out.object_score[m] = torch.full_like(out.object_score[m], 10.0)
+        entry = self.model.encode_memory(frame, out, is_prompted=True, masks=override or None)[0]
+        obj.bank.add(entry)
+        obj.results[frame_idx] = self._result(out, 0, is_prompted=True)
+        return self._frame_outputs(state, frame_idx)
+
+    def _multimask(self, prompt: ObjectPrompt) -> bool:
+        # SAM: a single click is ambiguous, so return the best of several candidates.
+        clicks = sum(len(p.points) for p in prompt.by_modality.values() if p.points is not None)
+        others = any(p.box is not None or p.mask is not None for p in prompt.by_modality.values())
+        return clicks == 1 and not others
+
+    def _prev_mask_prompt(self, m: str, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
+        if m == "img":
+            S = self.model.config.image_size
+            return torch.sigmoid(F.interpolate(logits[None, None], size=(S, S), mode="bilinear", align_corners=False)[0, 0])
+        return torch.sigmoid(logits)
+
+    def _mask_to_logits(self, m: str, mask: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
+        if m == "img":  # stride-4 logits like the decoder's
+            h4, w4 = frame.image.s4.shape[-2:]
+            mask = F.interpolate(mask[None, None], size=(h4, w4), mode="bilinear", align_corners=False)[0, 0]
+        return (mask.to(self.device) - 0.5) * 20.0
+
+    def _result(self, out: TrackOutput, b: int, is_prompted: bool) -> FrameResult:
+        return FrameResult(logits={m: out.masks[m][b].detach().to("cpu", torch.float16) for m in self.modalities},
+                           object_score={m: float(out.object_score[m][b]) for m in self.modalities},
+                           is_prompted=is_prompted)
+
+    # ------------------------------------------------------------------------------ outputs
+    def _frame_outputs(self, state: InferenceState, frame_idx: int):
+        """(frame_idx, obj_ids, {m: logits}) at the camera's resolution / per point, for every object."""
+        frame = self.frame_features(state, frame_idx)
+        obj_ids = state.obj_ids
+        out = {}
+        for m in self.modalities:
+            rows = []
+            for oid in obj_ids:
+                res = state.objects[oid].results.get(frame_idx)
+                if res is None:
+                    rows.append(None)
+                    continue
+                lg = res.logits[m].float().to(self.device)
+                if res.object_score[m] <= 0:  # judged absent in this modality
+                    lg = torch.full_like(lg, NO_OBJ_LOGIT)
+                rows.append(lg)
+            if m == "img":
+                H, W = frame.camera.orig_hw
+                full = [torch.full((H, W), NO_OBJ_LOGIT) if r is None else
+                        self.model.upsample_image_logits(r[None], frame)[0].cpu() for r in rows]
+                out[m] = torch.stack(full) if full else torch.zeros(0, H, W)
+            else:
+                N = frame.num_points
+                full = [torch.full((N,), NO_OBJ_LOGIT) if r is None else r.cpu() for r in rows]
+                out[m] = torch.stack(full) if full else torch.zeros(0, N)
+        return frame_idx, obj_ids, out
+
+    @torch.inference_mode()
+    def propagate_in_video(self, state: InferenceState, start_frame_idx: int | None = None, reverse: bool = False,
+                           max_frame_num_to_track: int | None = None) -> Iterator[tuple[int, list[int], dict]]:
+        """Track every prompted object through the sequence, yielding each frame's outputs.
+
+        Starts at the earliest prompted frame (the latest when ``reverse``). An object is tracked
+        from its first prompt on; prompted frames keep their prompted result, as in SAM2.
+        """
+        if not state.objects or all(not o.prompts for o in state.objects.values()):
+            raise ValueError("add a prompt (add_new_points_or_box or add_new_mask) before propagating")
+        firsts = [o.first_prompted() for o in state.objects.values() if o.prompts]
+        lasts = [max(o.prompts) for o in state.objects.values() if o.prompts]
+        if start_frame_idx is None:
+            start_frame_idx = max(lasts) if reverse else min(firsts)
+        self._check_frame(state, start_frame_idx)
+        step = -1 if reverse else 1
+        end = -1 if reverse else state.num_frames
+        if max_frame_num_to_track is not None:
+            end = max(-1, min(state.num_frames, start_frame_idx + step * (max_frame_num_to_track + 1)))
+        for t in range(start_frame_idx, end, step):
+            frame = self.frame_features(state, t)
+            todo = []
+            for obj in state.objects.values():
+                if t in obj.prompts:
+                    continue  # keeps its prompted result
+                started = any((f <= t) if not reverse else (f >= t) for f in obj.prompts)
+                if started:
+                    todo.append(obj)
+                else:
+                    obj.results.pop(t, None)
+            if todo:
+                out = self.model.track_step(frame, [None] * len(todo), [o.bank.select(t, reverse) for o in todo])
+                entries = self.model.encode_memory(frame, out, is_prompted=False)
+                for b, (obj, entry) in enumerate(zip(todo, entries)):
+                    obj.bank.add(entry)
+                    obj.results[t] = self._result(out, b, is_prompted=False)
+            yield self._frame_outputs(state, t)

@@ -1,0 +1,563 @@
+"""Training SAM4D with simulated interactive prompting (paper Sec. 4.5, supp. A.2, Table A1).
+
+    python -m sam4d_lite.train --out runs/lite                 # lite config, train split, CPU
+    python -m sam4d_lite.train --out runs/lite --resume        # continue exactly where it stopped
+    torchrun --nproc_per_node 2 -m sam4d_lite.train --out runs/ddp   # data parallel (gloo on CPU)
+
+One step is one 8-frame clip with up to 6 objects, tracked frame by frame as at inference:
+
+- Prompt simulation (supp. A.2): the first frame is prompted; with probability 0.5 a second,
+  random frame is too (up to 2 prompted frames). The first prompt of each object is its true
+  mask (0.5), a click (0.25) or a box (0.25), in one modality: chosen at random when the object is
+  in both, else the one it is in. Corrective clicks (on the first frame with probability
+  ``correct_prob``, and on the second prompted frame) are sampled from the error region of the
+  modality doing worse — a positive click in a missed region, a negative one on a false
+  positive — and come with the previous mask logits as a dense prompt, as SAM and SAM2 do.
+- Losses as SAM2's: focal (x20) + dice (x1) on masks, L1 between predicted and actual IoU (x1),
+  object-score cross-entropy (x1). With several candidates only the best one's mask loss
+  backpropagates; a modality where the object is absent gets no mask or IoU supervision, only
+  the object-score target 0. Beyond the paper, the depth distribution that lifts image tokens
+  (UMPE) gets an auxiliary cross-entropy to the depth of the LiDAR points that project into each
+  token (``depth_weight``); the data has LiDAR, so the lifting need not be guessed.
+- AdamW + OneCycleLR (cosine, pct_start 0.4, initial lr = max/10) + gradient clipping (Table A1),
+  with a larger learning rate and clip for a small model trained from scratch.
+
+Checkpoints are atomic; ``--resume`` restores step, optimizer, scheduler and RNG. Each step's
+randomness is drawn from a generator seeded by (seed, step, rank), so a resumed run draws the
+same clips and prompts as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .checkpoint import atomic_torch_save, config_from_dict, load_checkpoint
+from .memory import MemoryBank
+from .model import SAM4DConfig, SAM4DLite, TrackOutput, build_sam4d
+from .prompts import ModalityPrompt, ObjectPrompt
+
+# ---------------------------------------------------------------------------------- prompt simulation
+
+
+def sample_click(gt: torch.Tensor, pred: torch.Tensor | None, rng: np.random.Generator) -> tuple[int, int] | None:
+    """A click as (flat index, label). Without ``pred``: a positive click inside ``gt``. With it: a
+    click in the error region, positive where the object was missed, negative on a false positive
+    (SAM's corrective clicks; the region is drawn with probability proportional to its area)."""
+    gt = gt.reshape(-1).bool()
+    if pred is None:
+        region, label = gt, 1
+    else:
+        pred = pred.reshape(-1).bool()
+        fn, fp = gt & ~pred, pred & ~gt
+        n_fn, n_fp = int(fn.sum()), int(fp.sum())
+        if n_fn + n_fp == 0:
+            region, label = gt, 1
+        elif rng.random() < n_fn / (n_fn + n_fp):
+            region, label = fn, 1
+        else:
+            region, label = fp, 0
+    idx = torch.nonzero(region).flatten()
+    if len(idx) == 0:
+        return None
+    return int(idx[rng.integers(len(idx))]), label
+
+
+def image_box(gt: torch.Tensor, rng: np.random.Generator, noise: float = 0.1) -> torch.Tensor:
+    """Tight box of an (S, S) mask with SAM2-style noise (a fraction of the box side) -> (2, 2) pixels."""
+    ys, xs = torch.nonzero(gt, as_tuple=True)
+    S = gt.shape[-1]
+    box = np.array([[xs.min().item(), ys.min().item()], [xs.max().item(), ys.max().item()]], dtype=np.float64)
+    side = box[1] - box[0]
+    box += rng.normal(0, noise, size=(2, 2)) * side
+    box = np.clip(box, 0, S - 1)
+    box = np.stack([box.min(0), np.maximum(box.max(0), box.min(0) + 1)])
+    return torch.tensor(box, dtype=torch.float32)
+
+
+def lidar_box(points: torch.Tensor, gt: torch.Tensor, rng: np.random.Generator, noise: float = 0.1) -> torch.Tensor:
+    """Bird's-eye-view box (2, 2) metres of an object's points, with noise like ``image_box``."""
+    xy = points[gt.bool(), :2]
+    box = torch.stack([xy.min(0).values, xy.max(0).values]).double().numpy()
+    side = np.maximum(box[1] - box[0], 0.2)
+    box += rng.normal(0, noise, size=(2, 2)) * side
+    box = np.stack([box.min(0), np.maximum(box.max(0), box.min(0) + 0.1)])
+    return torch.tensor(box, dtype=torch.float32)
+
+
+def click_coords(modality: str, idx: int, frame_input_points: torch.Tensor, S: int) -> torch.Tensor:
+    """A flat index into the target (S*S pixels or N points) -> the click's coordinates."""
+    if modality == "img":
+        y, x = divmod(idx, S)  # integer pixel centres, as the cameras
+        return torch.tensor([[float(x), float(y)]], dtype=torch.float32)
+    return frame_input_points[idx][None].float()
+
+
+# ---------------------------------------------------------------------------------- losses
+
+
+def sigmoid_focal(logits: torch.Tensor, target: torch.Tensor, alpha: float = 0.25, gamma: float = 2.0) -> torch.Tensor:
+    """Mean focal loss over the last dim (RetinaNet, as SAM/SAM2)."""
+    p = torch.sigmoid(logits)
+    ce = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    p_t = p * target + (1 - p) * (1 - target)
+    loss = ce * (1 - p_t) ** gamma
+    loss = (alpha * target + (1 - alpha) * (1 - target)) * loss
+    return loss.mean(-1)
+
+
+def dice(logits: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    p = torch.sigmoid(logits)
+    return 1 - (2 * (p * target).sum(-1) + 1) / (p.sum(-1) + target.sum(-1) + 1)
+
+
+def soft_iou(pred_bool: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    inter = (pred_bool & target).sum(-1).float()
+    union = (pred_bool | target).sum(-1).float()
+    return torch.where(union > 0, inter / union.clamp(min=1), torch.ones_like(inter))
+
+
+@dataclass
+class LossWeights:
+    focal: float = 20.0
+    dice: float = 1.0
+    iou: float = 1.0
+    score: float = 1.0
+    depth: float = 0.5
+
+
+def modality_targets(model: SAM4DLite, out: TrackOutput, m: str, frame) -> tuple[torch.Tensor, torch.Tensor]:
+    """Every candidate's logits and the truth on the same support: (O, K, L) and (O, L)."""
+    logits = out.all_masks[m]
+    if m == "img":
+        S = model.config.image_size
+        O, K = logits.shape[:2]
+        logits = F.interpolate(logits, size=(S, S), mode="bilinear", align_corners=False).reshape(O, K, S * S)
+        return logits, frame.img_gt.reshape(O, -1).float()
+    return logits, frame.pts_gt.float()
+
+
+def step_loss(model: SAM4DLite, out: TrackOutput, frame, feats, w: LossWeights) -> tuple[torch.Tensor, dict]:
+    """SAM2's losses for one frame's prediction of O objects, both modalities."""
+    total = 0.0
+    parts = {}
+    for m in model.modalities:
+        present = (frame.img_present if m == "img" else frame.pts_present).float()
+        logits, target = modality_targets(model, out, m, frame)
+        if m == "pts":  # only the points the encoder sees
+            valid = feats.lidar.point_valid
+            logits, target = logits[..., valid], target[..., valid]
+        focal = sigmoid_focal(logits, target[:, None])  # (O, K)
+        dl = dice(logits, target[:, None])
+        mask_loss = w.focal * focal + w.dice * dl
+        best = mask_loss.argmin(dim=1)  # only the best candidate backpropagates
+        ar = torch.arange(len(best))
+        with torch.no_grad():
+            actual = soft_iou(logits[ar, best] > 0, target.bool())
+        iou_l = (out.iou[m][ar, best] - actual).abs()
+        score_l = F.binary_cross_entropy_with_logits(out.object_score[m], present, reduction="none")
+        per_obj = present * (mask_loss[ar, best] + w.iou * iou_l) + w.score * score_l
+        total = total + per_obj.mean()
+        parts[f"{m}_mask"] = float((present * mask_loss[ar, best]).sum() / present.sum().clamp(min=1))
+        parts[f"{m}_iou"] = float((present * actual).sum() / present.sum().clamp(min=1))
+    return total, parts
+
+
+def depth_loss(model: SAM4DLite, feats, frame_input) -> torch.Tensor:
+    """Cross-entropy of the image tokens' depth distribution against the nearest depth bin of the
+    LiDAR points projecting into each token (closest point per token; tokens with none are skipped)."""
+    from .geometry import project
+
+    cam = feats.camera
+    uv, z = project(feats.points.double(), cam.K.double(), cam.camera_to_lidar.double())
+    S = cam.image_size
+    h, w = feats.image.s16.shape[-2:]
+    ok = (z > 0.5) & (uv[:, 0] >= 0) & (uv[:, 0] < S) & (uv[:, 1] >= 0) & (uv[:, 1] < S)
+    if not ok.any():
+        return feats.depth_prob.sum() * 0
+    cell = (uv[ok, 1] * h / S).long() * w + (uv[ok, 0] * w / S).long()
+    zmin = torch.full((h * w,), float("inf"), dtype=torch.float64).scatter_reduce(0, cell, z[ok], "amin")
+    has = torch.isfinite(zmin)
+    target = model.umpe.depth_bin_targets(zmin[has])
+    logp = feats.depth_prob.flatten(2)[0].T[has].clamp(min=1e-6).log()
+    return F.nll_loss(logp, target)
+
+
+# ---------------------------------------------------------------------------------- one clip
+
+
+@dataclass
+class SimConfig:
+    """Prompt simulation of supp. A.2."""
+
+    first_prompt_probs: tuple[float, float, float] = (0.5, 0.25, 0.25)  # mask, click, box
+    second_prompt_prob: float = 0.5
+    correct_prob: float = 0.5
+    box_noise: float = 0.1
+
+
+def first_prompt(clip_frame, o: int, rng: np.random.Generator, sim: SimConfig, modalities, S: int) -> ObjectPrompt:
+    present = [m for m in modalities if bool((clip_frame.img_present if m == "img" else clip_frame.pts_present)[o])]
+    if not present:
+        present = [m for m in modalities]
+    m = present[rng.integers(len(present))]
+    gt = clip_frame.img_gt[o] if m == "img" else clip_frame.pts_gt[o]
+    kind = rng.choice(3, p=np.array(sim.first_prompt_probs) / sum(sim.first_prompt_probs))
+    prompt = ObjectPrompt()
+    if not gt.any():  # absent in every modality of the model: a negative click somewhere
+        kind = 1
+    if kind == 0:
+        prompt.by_modality[m] = ModalityPrompt(mask=gt.float())
+    elif kind == 1:
+        click = sample_click(gt, None, rng) if gt.any() else (int(rng.integers(gt.numel())), 0)
+        pts = torch.as_tensor(clip_frame.input.points)
+        prompt.by_modality[m] = ModalityPrompt(points=click_coords(m, click[0], pts, S), labels=torch.tensor([click[1]]))
+    else:
+        pts = torch.as_tensor(clip_frame.input.points)
+        box = image_box(gt, rng, sim.box_noise) if m == "img" else lidar_box(pts, gt, rng, sim.box_noise)
+        prompt.by_modality[m] = ModalityPrompt(box=box)
+    return prompt
+
+
+def corrective_prompt(model: SAM4DLite, out: TrackOutput, clip_frame, o: int, prev: ObjectPrompt | None,
+                      rng: np.random.Generator) -> ObjectPrompt:
+    """Adds one click in the error region of the worse modality, with the previous logits as a
+    dense prompt, to the object's prompt on this frame."""
+    S = model.config.image_size
+    ious = {}
+    preds = {}
+    for m in model.modalities:
+        present = bool((clip_frame.img_present if m == "img" else clip_frame.pts_present)[o])
+        if not present:
+            continue
+        logit = out.masks[m][o].detach()
+        if m == "img":
+            logit = F.interpolate(logit[None, None], size=(S, S), mode="bilinear", align_corners=False)[0, 0]
+        gt = clip_frame.img_gt[o] if m == "img" else clip_frame.pts_gt[o]
+        preds[m] = logit
+        ious[m] = float(soft_iou((logit > 0).reshape(1, -1), gt.reshape(1, -1).bool())[0])
+    prompt = ObjectPrompt(by_modality={k: ModalityPrompt(v.points, v.labels, v.box, None)
+                                       for k, v in (prev.by_modality.items() if prev else [])})
+    if not ious:
+        return prompt
+    m = min(ious, key=ious.get)
+    gt = clip_frame.img_gt[o] if m == "img" else clip_frame.pts_gt[o]
+    click = sample_click(gt, preds[m] > 0, rng)
+    if click is None:
+        return prompt
+    pts = torch.as_tensor(clip_frame.input.points)
+    xy = click_coords(m, click[0], pts, S)
+    mp = prompt.get(m)
+    if mp.points is None:
+        mp.points, mp.labels = xy, torch.tensor([click[1]])
+    else:
+        mp.points, mp.labels = torch.cat([mp.points, xy]), torch.cat([mp.labels, torch.tensor([click[1]])])
+    for k in model.modalities:  # previous masks as dense prompts (SAM's iterative refinement)
+        if k in preds or k == m:
+            prompt.get(k).mask = torch.sigmoid(preds.get(k, out.masks[k][o].detach()))
+    return prompt
+
+
+def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w: LossWeights) -> tuple[torch.Tensor, dict]:
+    """Track one clip with simulated prompts; returns the mean loss over frames and log values."""
+    cfg = model.config
+    O, T = len(clip.obj_ids), len(clip.frames)
+    banks = [MemoryBank(max_unprompted=cfg.max_unprompted, max_prompted=cfg.max_prompted) for _ in range(O)]
+    second = int(rng.integers(1, T)) if (T > 1 and rng.random() < sim.second_prompt_prob) else -1
+    total, logs, n = 0.0, {}, 0
+
+    def add(loss, parts):
+        nonlocal total, n
+        total = total + loss
+        n += 1
+        for k, v in parts.items():
+            logs[k] = logs.get(k, 0.0) + v
+
+    for t, cf in enumerate(clip.frames):
+        feats = model.encode_frame(cf.input)
+        if w.depth and "img" in model.modalities:
+            d = depth_loss(model, feats, cf.input)
+            total = total + w.depth * d
+            logs["depth"] = logs.get("depth", 0.0) + float(d)
+        memories = [b.select(t) for b in banks]
+        if t == 0:
+            prompts = [first_prompt(cf, o, rng, sim, model.modalities, cfg.image_size) for o in range(O)]
+            single = all(sum(len(p.points) for p in pr.by_modality.values() if p.points is not None) == 1 and
+                         all(p.box is None and p.mask is None for p in pr.by_modality.values()) for pr in prompts)
+            out = model.track_step(feats, prompts, memories, multimask=single)
+            add(*step_loss(model, out, cf, feats, w))
+            if rng.random() < sim.correct_prob:
+                prompts = [corrective_prompt(model, out, cf, o, prompts[o], rng) for o in range(O)]
+                out = model.track_step(feats, prompts, memories)
+                add(*step_loss(model, out, cf, feats, w))
+            override = {}
+            for m in model.modalities:  # a mask prompt is stored as the memory, as SAM2
+                rows = [pr.by_modality.get(m) for pr in prompts]
+                if any(r is not None and r.mask is not None and r.points is None for r in rows):
+                    mm = out.masks[m].clone()
+                    for o, r in enumerate(rows):
+                        if r is not None and r.mask is not None and r.points is None:
+                            mm[o] = mask_prompt_logits(model, m, r.mask, feats)
+                    override[m] = mm
+            entries = model.encode_memory(feats, out, is_prompted=True, masks=override or None)
+        elif t == second:
+            out = model.track_step(feats, [None] * O, memories)
+            add(*step_loss(model, out, cf, feats, w))
+            prompts = [corrective_prompt(model, out, cf, o, None, rng) for o in range(O)]
+            out = model.track_step(feats, prompts, memories)
+            add(*step_loss(model, out, cf, feats, w))
+            entries = model.encode_memory(feats, out, is_prompted=True)
+        else:
+            out = model.track_step(feats, [None] * O, memories)
+            add(*step_loss(model, out, cf, feats, w))
+            entries = model.encode_memory(feats, out, is_prompted=False)
+        for b, e in zip(banks, entries):
+            b.add(e)
+    logs = {k: v / (n if not k.startswith("depth") else T) for k, v in logs.items()}
+    return total / n, logs
+
+
+def mask_prompt_logits(model: SAM4DLite, m: str, mask: torch.Tensor, feats) -> torch.Tensor:
+    if m == "img":
+        h4, w4 = feats.image.s4.shape[-2:]
+        mask = F.interpolate(mask[None, None].float(), size=(h4, w4), mode="bilinear", align_corners=False)[0, 0]
+    return (mask.float() - 0.5) * 20.0
+
+
+# ---------------------------------------------------------------------------------- the loop
+
+
+@dataclass
+class TrainConfig:
+    """The training recipe (Table A1, scaled to a 2-core CPU)."""
+
+    steps: int = 1200
+    lr: float = 2e-3
+    weight_decay: float = 0.01
+    grad_clip: float = 1.0
+    pct_start: float = 0.4
+    clip_len: int = 8
+    max_objects: int = 4
+    seed: int = 0
+    ckpt_every: int = 50
+    log_every: int = 1
+    num_sequences: int = 24
+    frames_per_sequence: int = 40
+    variant: str = "sam4d"
+    image_size: int = 128
+    sim: SimConfig = field(default_factory=SimConfig)
+    weights: LossWeights = field(default_factory=LossWeights)
+
+
+def _dist_info() -> tuple[int, int]:
+    if "RANK" in os.environ and "WORLD_SIZE" in os.environ:
+        return int(os.environ["RANK"]), int(os.environ["WORLD_SIZE"])
+    return 0, 1
+
+
+def prepare_sequences(data: str | None, cache: Path, tc: TrainConfig, labels: str) -> list:
+    """Sequence folders to train on: ``data`` if given, else the train split generated into ``cache``."""
+    from data_synth import load_sequence  # noqa: F401  (fails early if the generator is missing)
+
+    if data:
+        root = Path(data)
+        if (root / "meta.json").is_file():
+            return [root]
+        dirs = sorted(p for p in root.iterdir() if (p / "meta.json").is_file())
+        if not dirs:
+            raise ValueError(f"--data {data}: no sequence folders (with meta.json) found")
+        return dirs
+    if labels != "truth":
+        raise ValueError("--labels pseudo needs a folder: --labels pseudo DIR")
+    from data_synth import SceneConfig, generate_sequence, save_sequence
+    from data_synth.splits import split_seeds
+
+    seeds = split_seeds("train")[: tc.num_sequences]
+    out = []
+    from tqdm import tqdm
+
+    for s in tqdm(seeds, desc="generating train split", disable=_dist_info()[0] != 0):
+        d = cache / f"seed_{s:05d}_{tc.frames_per_sequence}f"
+        if not (d / "meta.json").is_file():
+            save_sequence(generate_sequence(SceneConfig(seed=s, num_frames=tc.frames_per_sequence)), d)
+        out.append(d)
+    return out
+
+
+def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labels: str = "truth",
+          pseudo_dir: str | None = None, resume: bool = False, device: str = "cpu",
+          model_config: SAM4DConfig | None = None, rerun: bool = True, progress: bool = True) -> Path:
+    """Train and return the path of the final checkpoint (``out_dir/last.pt``)."""
+    import torch.distributed as dist
+    from tqdm import tqdm
+
+    from .data import ClipDataset
+
+    rank, world = _dist_info()
+    if world > 1 and not dist.is_initialized():
+        dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ckpt_path = out_dir / "last.pt"
+    torch.manual_seed(tc.seed)
+    cfg = model_config or SAM4DConfig.lite(image_size=tc.image_size)
+    state = None
+    if resume and ckpt_path.is_file():
+        state = load_checkpoint(ckpt_path)
+        cfg = config_from_dict(state["config"])
+    model = build_sam4d(cfg, variant=tc.variant).to(device)
+    if world > 1:  # every rank starts from rank 0's weights
+        for p in model.parameters():
+            dist.broadcast(p.data, src=0)
+    opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=tc.steps, pct_start=tc.pct_start,
+                                                anneal_strategy="cos", div_factor=10.0, final_div_factor=100.0)
+    start = 0
+    if state is not None:
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        torch.set_rng_state(state["torch_rng"])
+        start = int(state["step"])
+    seqs = prepare_sequences(pseudo_dir if labels == "pseudo" else data, out_dir.parent / "data_cache", tc, labels)
+    ds = ClipDataset(seqs, clip_len=tc.clip_len, max_objects=tc.max_objects, image_size=model.config.image_size,
+                     labels=labels, seed=tc.seed)
+    csv_path = out_dir / "train_log.csv"
+    log_cols = ["step", "lr", "loss", "img_mask", "img_iou", "pts_mask", "pts_iou", "depth", "sec_per_step"]
+    if rank == 0 and (start == 0 or not csv_path.is_file()):
+        with open(csv_path, "w", newline="") as f:
+            csv.writer(f).writerow(log_cols)
+    if rerun and rank == 0:
+        import rerun as rr
+
+        rr.init("sam4d_lite_train", spawn=False)
+        rr.save(str(out_dir / "train.rrd"))
+    model.train()
+    bar = tqdm(range(start, tc.steps), initial=start, total=tc.steps, desc="train", disable=not progress or rank != 0)
+    t_last = time.perf_counter()
+    for step in bar:
+        rng = np.random.default_rng((tc.seed, step, rank))
+        clip = ds.sample(rng)
+        loss, logs = run_clip(model, clip, rng, tc.sim, tc.weights)
+        opt.zero_grad(set_to_none=False)
+        loss.backward()
+        if world > 1:
+            for p in model.parameters():
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                dist.all_reduce(p.grad)
+                p.grad /= world
+        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        opt.step()
+        sched.step()
+        now = time.perf_counter()
+        dt, t_last = now - t_last, now
+        if rank == 0:
+            row = {"step": step + 1, "lr": sched.get_last_lr()[0], "loss": float(loss), "sec_per_step": dt, **logs}
+            bar.set_postfix(loss=f"{float(loss):.3f}", img=f"{logs.get('img_iou', 0):.2f}",
+                            pts=f"{logs.get('pts_iou', 0):.2f}", s_it=f"{dt:.2f}")
+            with open(csv_path, "a", newline="") as f:
+                csv.writer(f).writerow([row.get(c, "") for c in log_cols])
+            if rerun:
+                import rerun as rr
+
+                rr.set_time("step", sequence=step + 1)
+                for k, v in row.items():
+                    if k != "step":
+                        rr.log(f"train/{k}", rr.Scalars(float(v)))
+            if (step + 1) % tc.ckpt_every == 0 or step + 1 == tc.steps:
+                atomic_torch_save({
+                    "config": model.config.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
+                    "scheduler": sched.state_dict(), "step": step + 1, "torch_rng": torch.get_rng_state(),
+                    "train_config": asdict(tc),
+                }, ckpt_path)
+    if world > 1:
+        dist.barrier()
+    return ckpt_path
+
+
+def plot_curves(csv_path: str | Path, png_path: str | Path) -> None:
+    """Loss and training IoU curves from ``train_log.csv`` as a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(csv_path)))
+    step = np.array([int(r["step"]) for r in rows])
+
+    def col(k):
+        return np.array([float(r[k]) if r.get(k) not in (None, "") else np.nan for r in rows])
+
+    def smooth(x, k=25):
+        if len(x) < k:
+            return x
+        return np.convolve(np.nan_to_num(x), np.ones(k) / k, mode="valid")
+
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
+    ax[0].plot(step[: len(smooth(col("loss")))], smooth(col("loss")))
+    ax[0].set(title="loss (moving mean)", xlabel="step", yscale="log")
+    for k in ("img_iou", "pts_iou"):
+        ax[1].plot(step[: len(smooth(col(k)))], smooth(col(k)), label=k)
+    ax[1].set(title="training IoU (moving mean)", xlabel="step", ylim=(0, 1))
+    ax[1].legend()
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="python -m sam4d_lite.train", description=__doc__.split("\n")[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", required=True, help="run folder: last.pt, train_log.csv, train.rrd")
+    p.add_argument("--data", help="a sequence folder or a folder of them (default: generate the train split)")
+    p.add_argument("--labels", nargs="+", default=["truth"], metavar=("truth|pseudo", "DIR"),
+                   help="'truth' (the generator's labels) or 'pseudo DIR' (the data engine's output)")
+    p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--variant", default="sam4d", choices=["sam4d", "camera-only", "lidar-only", "no-ego"])
+    p.add_argument("--image-size", type=int, default=128, help="second input resolution for the ablation, e.g. 192")
+    p.add_argument("--config", choices=["lite", "base"], default="lite")
+    p.add_argument("--tiny", action="store_true", help="a very small model (tests, smoke runs)")
+    p.add_argument("--no-rerun", action="store_true")
+    for f in fields(TrainConfig):
+        if f.type in ("int", "float", int, float):
+            p.add_argument("--" + f.name.replace("_", "-"), type=int if f.type in ("int", int) else float,
+                           default=getattr(TrainConfig, f.name))
+    a = p.parse_args(argv)
+    labels = a.labels[0]
+    if labels not in ("truth", "pseudo") or (labels == "pseudo") != (len(a.labels) == 2) or len(a.labels) > 2:
+        p.error("--labels takes 'truth' or 'pseudo DIR'")
+    tc = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)
+                        if f.type in ("int", "float", int, float)}, variant=a.variant, image_size=a.image_size)
+    cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
+    if a.tiny:
+        cfg = tiny_config(image_size=a.image_size)
+    path = train(tc, a.out, data=a.data, labels=labels, pseudo_dir=a.labels[1] if labels == "pseudo" else None,
+                 resume=a.resume, device=a.device, model_config=cfg, rerun=not a.no_rerun)
+    if _dist_info()[0] == 0:
+        plot_curves(Path(a.out) / "train_log.csv", Path(a.out) / "train_curves.png")
+        print(f"checkpoint: {path}")
+
+
+def tiny_config(**overrides) -> SAM4DConfig:
+    """A very small model for tests and smoke runs."""
+    kw = dict(d_model=32, mem_dim=16, image_size=64, image_channels=(8, 16, 24, 32), image_global_blocks=1,
+              voxel_size=0.5, lidar_channels=(8, 8, 16, 16, 32), mcma_layers=1, num_heads=2, decoder_depth=1,
+              max_unprompted=2, max_prompted=1)
+    kw.update(overrides)
+    return SAM4DConfig(**kw)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

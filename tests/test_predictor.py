@@ -1,0 +1,155 @@
+"""The model and the interactive predictor on a small generated sequence (an untrained tiny model:
+these tests check shapes, plumbing and errors; quality is the evaluate command's job)."""
+
+import numpy as np
+import pytest
+import torch
+
+from data_synth import SceneConfig, generate_sequence
+from sam4d_lite.memory import MemoryBank
+from sam4d_lite.model import FrameInput, SAM4DLite
+from sam4d_lite.predictor import SAM4DPredictor
+from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
+from sam4d_lite.train import tiny_config
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return generate_sequence(SceneConfig(seed=3, num_frames=6, image_width=96, image_height=64, lidar_columns=256))
+
+
+@pytest.fixture(scope="module")
+def predictor():
+    torch.manual_seed(0)
+    return SAM4DPredictor(SAM4DLite(tiny_config()))
+
+
+def _some_instance(seq, frame=0, camera="FRONT"):
+    inst = seq.frames[frame].instance_maps[camera]
+    ids, counts = np.unique(inst[inst > 0], return_counts=True)
+    oid = int(ids[np.argmax(counts)])
+    v, u = np.argwhere(inst == oid)[0]
+    return oid, float(u) + 0.5, float(v) + 0.5
+
+
+def test_click_in_image_gives_masks_in_both_modalities(seq, predictor):
+    state = predictor.init_state(seq)
+    oid, u, v = _some_instance(seq)
+    f, ids, out = predictor.add_new_points_or_box(state, 0, oid, points=[[u, v]], labels=[1])
+    H, W = seq.frames[0].images["FRONT"].shape[:2]
+    assert f == 0 and ids == [oid]
+    assert out["img"].shape == (1, H, W)
+    assert out["pts"].shape == (1, len(seq.frames[0].points))
+    assert torch.isfinite(out["img"]).all() and torch.isfinite(out["pts"]).all()
+
+
+def test_lidar_click_and_box_and_mask(seq, predictor):
+    state = predictor.init_state(seq)
+    fr = seq.frames[1]
+    i = int(np.argmax(fr.point_instance > 0))
+    p = fr.points[i]
+    predictor.add_new_points_or_box(state, 1, 7, points=[p], labels=[1], modality="pts")
+    _, _, out = predictor.add_new_points_or_box(state, 1, 7, box=[[p[0] - 1, p[1] - 1], [p[0] + 1, p[1] + 1]],
+                                                modality="pts", clear_old_points=False)
+    assert out["img"].shape[0] == 1
+    _, ids, out = predictor.add_new_mask(state, 1, 8, fr.point_instance == fr.point_instance[i], modality="pts")
+    assert ids == [7, 8]
+    # a mask prompt is kept as that modality's output (SAM2 behaviour)
+    assert torch.equal(out["pts"][1] > 0, torch.as_tensor(fr.point_instance == fr.point_instance[i]))
+
+
+def test_propagation_forward_reverse_and_late_object(seq, predictor):
+    state = predictor.init_state(seq)
+    oid, u, v = _some_instance(seq)
+    predictor.add_new_points_or_box(state, 0, oid, points=[[u, v]], labels=[1])
+    frames = [f for f, _, _ in predictor.propagate_in_video(state)]
+    assert frames == list(range(seq.num_frames))
+    # a second object added mid-sequence is tracked from there on
+    oid2, u2, v2 = _some_instance(seq, frame=3)
+    predictor.add_new_points_or_box(state, 3, 1000 + oid2, points=[[u2, v2]], labels=[1])
+    seen = {}
+    for f, ids, out in predictor.propagate_in_video(state):
+        seen[f] = (ids, out)
+    assert sorted(seen) == list(range(seq.num_frames))
+    ids, out = seen[1]
+    assert ids == [oid, 1000 + oid2]
+    assert (out["img"][1] < -100).all(), "an object is not tracked before its first prompt"
+    assert state.objects[1000 + oid2].results.keys() >= {3, 4, 5}
+    rev = [f for f, _, _ in predictor.propagate_in_video(state, start_frame_idx=5, reverse=True)]
+    assert rev == list(range(5, -1, -1))
+    assert 2 in state.objects[1000 + oid2].results, "reverse propagation tracks the late object backwards"
+
+
+def test_memory_bank_is_bounded_and_selects_neighbours():
+    bank = MemoryBank(max_unprompted=2, max_prompted=1, keep=4)
+
+    class E:
+        def __init__(self, f, p):
+            self.frame_idx, self.is_prompted = f, p
+
+    bank.add(E(0, True))
+    for f in range(1, 12):
+        bank.add(E(f, False))
+    assert len(bank) <= 1 + 5
+    sel = bank.select(12)
+    assert [e.frame_idx for e in sel] == [0, 11, 10]
+    assert [e.frame_idx for e in bank.select(9, reverse=True)] == [0, 10, 11]
+
+
+def test_batched_objects_equal_one_at_a_time(seq):
+    """B objects tracked together (memory padded across objects) equal each tracked alone."""
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config()).eval()
+    with torch.no_grad():
+        f0 = model.encode_frame(FrameInput.from_sequence(seq, 0))
+        f1 = model.encode_frame(FrameInput.from_sequence(seq, 1))
+        prompts = [ObjectPrompt({"img": ModalityPrompt(points=torch.tensor([[10.0, 20.0]]), labels=torch.tensor([1]))}),
+                   ObjectPrompt({"pts": ModalityPrompt(points=torch.tensor([[8.0, 1.0, -1.0]]), labels=torch.tensor([1]))})]
+        out0 = model.track_step(f0, prompts, [[], []])
+        mem = model.encode_memory(f0, out0, is_prompted=True)
+        # object 0 remembers one frame, object 1 two (different memory lengths -> padding)
+        out_extra = model.track_step(f1, [prompts[1]], [[mem[1]]])
+        mem_b1 = [mem[1], model.encode_memory(f1, out_extra, is_prompted=True)[0]]
+        together = model.track_step(f1, [None, None], [[mem[0]], mem_b1])
+        alone = [model.track_step(f1, [None], [[mem[0]]]), model.track_step(f1, [None], [mem_b1])]
+    for m in ("img", "pts"):
+        for b in range(2):
+            torch.testing.assert_close(together.masks[m][b], alone[b].masks[m][0], atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(points=[[1e6, 5]], labels=[1]), "outside"),
+    (dict(points=[[np.nan, 5]], labels=[1]), "NaN"),
+    (dict(points=[[5, 5]], labels=[2]), "labels"),
+    (dict(points=[[5, 5], [6, 6]], labels=[1]), "labels"),
+    (dict(box=[50, 40, 10, 10]), "swapped"),
+    (dict(points=[[5, 5, 1]], labels=[1]), "points"),
+    (dict(), "points"),
+])
+def test_bad_prompts_raise_clear_errors(seq, predictor, kwargs, match):
+    state = predictor.init_state(seq)
+    with pytest.raises(ValueError, match=match):
+        predictor.add_new_points_or_box(state, 0, 1, **kwargs)
+
+
+def test_bad_frame_and_modality(seq, predictor):
+    state = predictor.init_state(seq)
+    with pytest.raises(ValueError, match="frame_idx"):
+        predictor.add_new_points_or_box(state, seq.num_frames, 1, points=[[5, 5]], labels=[1])
+    with pytest.raises(ValueError, match="modality"):
+        predictor.add_new_points_or_box(state, 0, 1, points=[[5, 5]], labels=[1], modality="radar")
+    with pytest.raises(ValueError, match="prompt"):
+        list(predictor.propagate_in_video(state))
+
+
+def test_bad_sequences_rejected(seq, predictor):
+    import copy
+
+    bad = copy.deepcopy(seq)
+    bad.frames[2].points = np.zeros((0, 3), np.float32)
+    with pytest.raises(ValueError, match="empty point cloud"):
+        predictor.init_state(bad)
+    bad = copy.deepcopy(seq)
+    bad.frames[1].lidar_to_world = bad.frames[1].lidar_to_world @ np.diag([2.0, 1, 1, 1])
+    with pytest.raises(ValueError, match="lidar_to_world"):
+        predictor.init_state(bad)
