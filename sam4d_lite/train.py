@@ -531,7 +531,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--tiny", action="store_true", help="a very small model (tests, smoke runs)")
     p.add_argument("--no-rerun", action="store_true")
     for f in fields(TrainConfig):
-        if f.type in ("int", "float", int, float):
+        if f.type in ("int", "float", int, float) and f.name != "image_size":
             p.add_argument("--" + f.name.replace("_", "-"), type=int if f.type in ("int", int) else float,
                            default=getattr(TrainConfig, f.name))
     a = p.parse_args(argv)
@@ -539,7 +539,8 @@ def main(argv: list[str] | None = None) -> None:
     if labels not in ("truth", "pseudo") or (labels == "pseudo") != (len(a.labels) == 2) or len(a.labels) > 2:
         p.error("--labels takes 'truth' or 'pseudo DIR'")
     tc = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)
-                        if f.type in ("int", "float", int, float)}, variant=a.variant, image_size=a.image_size)
+                        if f.type in ("int", "float", int, float) and f.name != "image_size"},
+                     variant=a.variant, image_size=a.image_size)
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)
