@@ -157,8 +157,9 @@ def step_loss(model: SAM4DLite, out: TrackOutput, frame, feats, w: LossWeights) 
         if m == "pts":  # only the points the encoder sees
             valid = feats.lidar.point_valid
             logits, target = logits[..., valid], target[..., valid]
-        focal = sigmoid_focal(logits, target[:, None])  # (O, K)
-        dl = dice(logits, target[:, None])
+        tgt = target[:, None].expand_as(logits)
+        focal = sigmoid_focal(logits, tgt)  # (O, K)
+        dl = dice(logits, tgt)
         mask_loss = w.focal * focal + w.dice * dl
         best = mask_loss.argmin(dim=1)  # only the best candidate backpropagates
         ar = torch.arange(len(best))
@@ -288,7 +289,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
         if w.depth and "img" in model.modalities:
             d = depth_loss(model, feats, cf.input)
             total = total + w.depth * d
-            logs["depth"] = logs.get("depth", 0.0) + float(d)
+            logs["depth"] = logs.get("depth", 0.0) + float(d.detach())
         memories = [b.select(t) for b in banks]
         if t == 0:
             prompts = [first_prompt(cf, o, rng, sim, model.modalities, cfg.image_size) for o in range(O)]
@@ -396,8 +397,12 @@ def prepare_sequences(data: str | None, cache: Path, tc: TrainConfig, labels: st
 
 def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labels: str = "truth",
           pseudo_dir: str | None = None, resume: bool = False, device: str = "cpu",
-          model_config: SAM4DConfig | None = None, rerun: bool = True, progress: bool = True) -> Path:
-    """Train and return the path of the final checkpoint (``out_dir/last.pt``)."""
+          model_config: SAM4DConfig | None = None, rerun: bool = True, progress: bool = True,
+          stop_after: int | None = None) -> tuple[Path, SAM4DLite]:
+    """Train; returns the checkpoint path (``out_dir/last.pt``) and the trained model.
+
+    ``stop_after`` ends the run after that many steps without finishing the schedule, as an
+    interruption would (tests of ``resume`` use it)."""
     import torch.distributed as dist
     from tqdm import tqdm
 
@@ -446,10 +451,12 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     bar = tqdm(range(start, tc.steps), initial=start, total=tc.steps, desc="train", disable=not progress or rank != 0)
     t_last = time.perf_counter()
     for step in bar:
+        if stop_after is not None and step >= start + stop_after:
+            break
         rng = np.random.default_rng((tc.seed, step, rank))
         clip = ds.sample(rng)
         loss, logs = run_clip(model, clip, rng, tc.sim, tc.weights)
-        opt.zero_grad(set_to_none=False)
+        opt.zero_grad(set_to_none=True)  # an unused parameter is skipped, the same way after a resume
         loss.backward()
         if world > 1:
             for p in model.parameters():
@@ -483,7 +490,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
                 }, ckpt_path)
     if world > 1:
         dist.barrier()
-    return ckpt_path
+    return ckpt_path, model
 
 
 def plot_curves(csv_path: str | Path, png_path: str | Path) -> None:
@@ -544,7 +551,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)
-    path = train(tc, a.out, data=a.data, labels=labels, pseudo_dir=a.labels[1] if labels == "pseudo" else None,
+    path, _ = train(tc, a.out, data=a.data, labels=labels, pseudo_dir=a.labels[1] if labels == "pseudo" else None,
                  resume=a.resume, device=a.device, model_config=cfg, rerun=not a.no_rerun)
     if _dist_info()[0] == 0:
         plot_curves(Path(a.out) / "train_log.csv", Path(a.out) / "train_curves.png")

@@ -1,0 +1,137 @@
+"""Training: prompt simulation, losses, the loop (loss goes down, resume is exact, DDP keeps ranks equal)."""
+
+import os
+import socket
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from data_synth import SceneConfig, generate_sequence, save_sequence
+from sam4d_lite import train as T
+from sam4d_lite.data import ClipDataset
+from sam4d_lite.model import SAM4DLite
+
+
+@pytest.fixture(scope="module")
+def seq_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("train_data") / "seq"
+    save_sequence(generate_sequence(SceneConfig(seed=1000, num_frames=5, image_width=96, image_height=64,
+                                                lidar_columns=256)), d)
+    return d
+
+
+def tiny_train_config(**kw):
+    base = dict(steps=4, lr=3e-3, clip_len=3, max_objects=2, ckpt_every=2, image_size=64)
+    base.update(kw)
+    return T.TrainConfig(**base)
+
+
+def test_clicks_fall_in_the_error_region():
+    rng = np.random.default_rng(0)
+    gt = torch.zeros(20, 20, dtype=torch.bool)
+    gt[5:15, 5:15] = True
+    pred = torch.zeros_like(gt)
+    pred[5:15, 5:10] = True  # right half missed
+    pred[0:3, 0:3] = True  # a false positive
+    for _ in range(200):
+        idx, label = T.sample_click(gt, pred, rng)
+        y, x = divmod(idx, 20)
+        if label == 1:
+            assert gt[y, x] and not pred[y, x], "a positive click lands on a missed pixel"
+        else:
+            assert pred[y, x] and not gt[y, x], "a negative click lands on a false positive"
+    idx, label = T.sample_click(gt, None, rng)
+    assert label == 1 and gt.reshape(-1)[idx]
+
+
+def test_boxes_enclose_the_object():
+    rng = np.random.default_rng(0)
+    gt = torch.zeros(32, 32, dtype=torch.bool)
+    gt[4:10, 12:30] = True
+    box = T.image_box(gt, rng, noise=0.0)
+    ys, xs = torch.nonzero(gt, as_tuple=True)
+    assert box[0, 0] <= xs.min() and box[0, 1] <= ys.min() and box[1, 0] >= xs.max() and box[1, 1] >= ys.max()
+    pts = torch.randn(100, 3) * 5
+    mask = pts[:, 0] > 2
+    b = T.lidar_box(pts, mask, rng, noise=0.0)
+    inside = ((pts[:, :2] >= b[0]) & (pts[:, :2] <= b[1])).all(1)
+    assert inside[mask].all()
+    noisy = T.image_box(gt, rng, noise=0.1)
+    assert (noisy[1] > noisy[0]).all()
+
+
+def test_losses_match_their_definitions():
+    logits = torch.tensor([[2.0, -1.0, 0.5]])
+    target = torch.tensor([[1.0, 0.0, 1.0]])
+    p = torch.sigmoid(logits)
+    ce = -(target * p.log() + (1 - target) * (1 - p).log())
+    pt = p * target + (1 - p) * (1 - target)
+    alpha = 0.25 * target + 0.75 * (1 - target)
+    torch.testing.assert_close(T.sigmoid_focal(logits, target), (alpha * ce * (1 - pt) ** 2).mean(-1))
+    torch.testing.assert_close(T.dice(logits, target),
+                               1 - (2 * (p * target).sum(-1) + 1) / (p.sum(-1) + target.sum(-1) + 1))
+
+
+def test_a_few_steps_lower_the_loss_on_a_fixed_clip(seq_dir):
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64))
+    ds = ClipDataset([seq_dir], clip_len=3, max_objects=2, image_size=64, augment=False)
+    clip = ds.sample(np.random.default_rng(0))
+    opt = torch.optim.AdamW(model.parameters(), lr=3e-3)
+    sim = T.SimConfig(first_prompt_probs=(0.0, 1.0, 0.0), second_prompt_prob=0.0, correct_prob=0.0)
+    losses = []
+    for _ in range(12):
+        loss, _ = T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss))
+    assert np.mean(losses[-3:]) < 0.7 * np.mean(losses[:3]), losses
+
+
+def test_resume_equals_uninterrupted(seq_dir, tmp_path):
+    kw = dict(data=str(seq_dir), model_config=T.tiny_config(image_size=64), rerun=False, progress=False)
+    _, full = T.train(tiny_train_config(), tmp_path / "full", **kw)
+    T.train(tiny_train_config(), tmp_path / "cut", stop_after=2, **kw)
+    _, resumed = T.train(tiny_train_config(), tmp_path / "cut", resume=True, **kw)
+    for (k, a), b in zip(full.state_dict().items(), resumed.state_dict().values()):
+        torch.testing.assert_close(a, b, msg=f"{k} differs after resume")
+    ck = torch.load(tmp_path / "cut" / "last.pt", weights_only=False)
+    assert ck["step"] == 4
+    assert not list((tmp_path / "cut").glob(".*.tmp")), "no temporary files are left behind"
+    lines = (tmp_path / "cut" / "train_log.csv").read_text().splitlines()
+    assert len(lines) == 1 + 4, "the log has one row per step, across the interruption"
+
+
+def _free_port():
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _ddp_worker(rank, world, port, seq_dir, out):
+    os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.set_num_threads(1)
+    _, model = T.train(tiny_train_config(steps=2), Path(out), data=str(seq_dir),
+                       model_config=T.tiny_config(image_size=64), rerun=False, progress=False)
+    torch.save(model.state_dict(), Path(out) / f"rank{rank}.pt")
+    import torch.distributed as dist
+
+    dist.destroy_process_group()
+
+
+def test_ddp_two_gloo_ranks_hold_the_same_weights(seq_dir, tmp_path):
+    import torch.multiprocessing as mp
+
+    mp.start_processes(_ddp_worker, args=(2, _free_port(), str(seq_dir), str(tmp_path)), nprocs=2,
+                       start_method="spawn")
+    a = torch.load(tmp_path / "rank0.pt")
+    b = torch.load(tmp_path / "rank1.pt")
+    init = SAM4DLite(T.tiny_config(image_size=64)).state_dict()
+    moved = False
+    for k in a:
+        torch.testing.assert_close(a[k], b[k], msg=f"{k} differs between ranks")
+        moved |= not torch.allclose(a[k], init[k])
+    assert moved, "the weights were trained"
