@@ -250,7 +250,8 @@ def project_image_mask(seq, t: int, camera: str, mask: np.ndarray) -> np.ndarray
     fr, cam = seq.frames[t], seq.cameras[camera]
     uv, z = project(fr.points.astype(np.float64), cam.K, cam.camera_to_lidar)
     uv, z = np.asarray(uv), np.asarray(z)
-    u, v = np.floor(uv[:, 0]).astype(int), np.floor(uv[:, 1]).astype(int)
+    # integer pixel centres: pixel i covers [i - 0.5, i + 0.5)
+    u, v = np.floor(uv[:, 0] + 0.5).astype(int), np.floor(uv[:, 1] + 0.5).astype(int)
     ok = (z > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
     out = np.zeros(len(fr.points), bool)
     out[ok] = mask[v[ok], u[ok]]
@@ -266,6 +267,122 @@ def run_semi(predictor, seqs, camera, kinds=PROMPTS, progress=True, project=Fals
     return rows
 
 
+def _refine_click(predictor, state, seq, obj: EvalObject, t: int, out, ids, camera: str):
+    """One corrective click on frame t in the modality doing worse; returns the new outputs."""
+    gts = truth(seq, t, camera, obj.obj_id)
+    row = ids.index(obj.obj_id)
+    scores = {m: iou(out[m][row].numpy() > 0, gts[m]) for m in predictor.modalities if gts[m].any()}
+    if not scores:
+        return ids, out
+    worst = min(scores, key=scores.get)
+    click = corrective_click(seq, t, worst, gts[worst], out[worst][row].numpy() > 0)
+    if click is None:
+        return ids, out
+    _, ids, out = predictor.add_new_points_or_box(state, t, obj.obj_id, points=click[0], labels=click[1],
+                                                  modality=worst, clear_old_points=False)
+    return ids, out
+
+
+def _frame_iou(seq, t, camera, oid, out, ids, modalities):
+    """Mean IoU over the modalities the object is present in on frame t (None if absent)."""
+    gts = truth(seq, t, camera, oid)
+    row = ids.index(oid)
+    vals = [iou(out[m][row].numpy() > 0, gts[m]) for m in modalities if gts[m].any()]
+    return float(np.mean(vals)) if vals else None
+
+
+def _score_track(scores, key, seq, camera, oid, outputs, prompted):
+    for t, (ids, out) in outputs.items():
+        if t in prompted:
+            continue
+        fr = seq.frames[t]
+        row = ids.index(oid)
+        if "img" in out:
+            scores.add(key, t, "img", out["img"][row].numpy() > 0, fr.instance_maps[camera] == oid)
+        if "pts" in out:
+            scores.add(key, t, "pts", out["pts"][row].numpy() > 0, fr.point_instance == oid)
+
+
+def run_interactive(predictor, seqs, camera, mode: str, max_prompted: int = 4, threshold: float = 0.75,
+                    progress=True) -> list[dict]:
+    """Fig. 6: offline and online interactive stream segmentation, one object at a time.
+
+    Both start with 3 clicks on the object's first frame. ``offline``: propagate, then prompt the
+    frame with the lowest IoU (one corrective click in the worse modality, with 3 clicks' budget
+    as on the first frame) and propagate again, until ``max_prompted`` frames are prompted.
+    ``online``: propagate frame by frame and prompt any frame whose IoU falls below
+    ``threshold``, until the budget is spent. Rows: the scores after k prompted frames
+    (k = 1..max_prompted; unprompted frames only are scored, as DAVIS)."""
+    from tqdm import tqdm
+
+    per_k = {k: StreamScores() for k in range(1, max_prompted + 1)}
+    for si, (seq, objs) in enumerate(tqdm(seqs, desc=mode, disable=not progress, leave=False)):
+        state = predictor.init_state(seq, camera=camera)
+        for obj in objs:
+            predictor.reset_state(state)
+            mods = tuple(m for m in obj.first_modalities if m in predictor.modalities) or predictor.modalities[:1]
+            prompt_object(predictor, state, seq, obj, obj.first_frame, "3-click", mods, camera)
+            prompted = [obj.first_frame]
+            if mode == "offline":
+                for k in range(1, max_prompted + 1):
+                    outputs = {t: (ids, out) for t, ids, out in predictor.propagate_in_video(state)}
+                    _score_track(per_k[k], (si, obj.obj_id), seq, camera, obj.obj_id, outputs, set(prompted))
+                    if k == max_prompted:
+                        break
+                    cand = {t: _frame_iou(seq, t, camera, obj.obj_id, o, i, predictor.modalities)
+                            for t, (i, o) in outputs.items() if t not in prompted}
+                    cand = {t: v for t, v in cand.items() if v is not None}
+                    if not cand:
+                        for kk in range(k + 1, max_prompted + 1):
+                            _score_track(per_k[kk], (si, obj.obj_id), seq, camera, obj.obj_id, outputs, set(prompted))
+                        break
+                    t = min(cand, key=cand.get)
+                    i, o = outputs[t]
+                    for _ in range(3):
+                        i, o = _refine_click(predictor, state, seq, obj, t, o, i, camera)
+                    prompted.append(t)
+            else:
+                for k in range(1, max_prompted + 1):
+                    predictor.reset_state(state)
+                    prompt_object(predictor, state, seq, obj, obj.first_frame, "3-click", mods, camera)
+                    used, outputs, fixed = 1, {}, {obj.first_frame}
+                    for t, ids, out in predictor.propagate_in_video(state):
+                        v = _frame_iou(seq, t, camera, obj.obj_id, out, ids, predictor.modalities)
+                        if t != obj.first_frame and used < k and v is not None and v < threshold:
+                            for _ in range(3):
+                                ids, out = _refine_click(predictor, state, seq, obj, t, out, ids, camera)
+                            used += 1
+                            fixed.add(t)
+                        outputs[t] = (ids, out)
+                    _score_track(per_k[k], (si, obj.obj_id), seq, camera, obj.obj_id, outputs, fixed)
+    rows = []
+    for k, sc in per_k.items():
+        s = sc.summary()
+        rows.append(dict(prompt="3-click", prompt_modality="both", prompted_frames=k, **{kk: s[kk] for kk in KEYS}))
+    return rows
+
+
+def plot_interactive(rows_by_mode: dict[str, list[dict]], png: str | Path) -> None:
+    """Fig. 6 as a PNG: mIoU of both modalities against the number of prompted frames."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(rows_by_mode), figsize=(5 * len(rows_by_mode), 3.5), squeeze=False)
+    for ax, (mode, rows) in zip(axes[0], rows_by_mode.items()):
+        k = [r["prompted_frames"] for r in rows]
+        for key, label in (("image_miou", "image mIoU"), ("image_jf", "image J&F"), ("lidar_miou", "LiDAR mIoU")):
+            if any(r[key] is not None for r in rows):
+                ax.plot(k, [r[key] for r in rows], marker="o", label=label)
+        ax.set(title=f"{mode} interactive", xlabel="prompted frames", ylabel="%", ylim=(0, 100))
+        ax.legend()
+    fig.tight_layout()
+    Path(png).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=100)
+    plt.close(fig)
+
+
 # ---------------------------------------------------------------------------------- tables
 
 
@@ -274,6 +391,11 @@ def _fmt(v, nd=1):
 
 
 def markdown_table(protocol: str, rows: list[dict], variant: str) -> str:
+    if protocol in ("offline", "online"):
+        lines = ["| prompted frames | image mIoU | image J&F | image NMP | LiDAR mIoU | LiDAR NMP |", "|---|---|---|---|---|---|"]
+        for r in rows:
+            lines.append(f"| {r['prompted_frames']} | " + " | ".join(_fmt(r[k]) for k in KEYS) + " |")
+        return "\n".join(lines)
     if protocol == "cross-modal":
         lines = ["| prompt modality | prompt | image mIoU (%) | LiDAR mIoU (%) | paper image | paper LiDAR |",
                  "|---|---|---|---|---|---|"]
@@ -350,7 +472,10 @@ def evaluate(args) -> dict:
         rows = run_semi(predictor, seqs, args.camera, kinds, progress=not args.quiet,
                         project=args.variant == "sam2-project")
     else:
-        raise ValueError(f"--protocol {args.protocol!r} is not implemented yet; use cross-modal or semi")
+        rows = run_interactive(predictor, seqs, args.camera, args.protocol, max_prompted=args.max_prompted,
+                               progress=not args.quiet)
+        if args.plot:
+            plot_interactive({args.protocol: rows}, args.plot)
     for r in rows:
         r["variant"] = args.variant
     return {"protocol": args.protocol, "variant": args.variant, "checkpoint": str(args.checkpoint or "shipped"),
@@ -372,6 +497,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-pixels", type=int, default=100)
     p.add_argument("--min-points", type=int, default=20)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--max-prompted", type=int, default=4, help="offline/online: prompted frames budget")
+    p.add_argument("--plot", help="offline/online: write Fig. 6 as this PNG")
     p.add_argument("--json", help="write every figure here")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)

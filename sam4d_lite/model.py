@@ -9,8 +9,10 @@ Both modalities walk one code path: every component holds its per-modality parts
 ``ModuleDict`` keyed by ``"img"`` / ``"pts"`` and loops over the modalities present, so the
 camera-only and LiDAR-only ablation models (Table 4) are the same class with one modality.
 
-Sizes: ``SAM4DConfig.lite()`` is sized for a 2-core CPU (128x128 images, 0.25 m voxels, width
-64, 4 + 2 memory frames); ``SAM4DConfig.base()`` is a larger preset (256x256, width 128).
+Sizes: ``SAM4DConfig.lite()`` is sized for a 2-core CPU (256x256 images, 0.25 m voxels, width
+64, 4 + 2 memory frames); ``SAM4DConfig.base()`` is a larger preset (384x384, 0.15 m, width 128).
+At 128x128 the street's cars and pedestrians shrink to a few stride-4 mask cells, too coarse to
+segment; 256 keeps the generator's camera resolution.
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ class SAM4DConfig:
     modalities: tuple[str, ...] = MODALITIES
     d_model: int = 64
     mem_dim: int = 32
-    image_size: int = 128
+    image_size: int = 256
     image_channels: tuple[int, ...] = (24, 48, 96, 128)
     image_global_blocks: int = 1
     voxel_size: float = 0.25
@@ -74,7 +76,7 @@ class SAM4DConfig:
 
     @classmethod
     def base(cls, **overrides) -> "SAM4DConfig":
-        kw = dict(d_model=128, mem_dim=64, image_size=256, image_channels=(32, 64, 128, 192),
+        kw = dict(d_model=128, mem_dim=64, image_size=384, image_channels=(32, 64, 128, 192),
                   image_global_blocks=2, voxel_size=0.15, lidar_channels=(32, 32, 64, 128, 192),
                   mcma_layers=3, num_heads=8, max_unprompted=6, max_prompted=2)
         kw.update(overrides)

@@ -355,7 +355,9 @@ class TrainConfig:
     num_sequences: int = 24
     frames_per_sequence: int = 40
     variant: str = "sam4d"
-    image_size: int = 128
+    image_size: int = 256
+    min_pixels: int = 100
+    min_points: int = 20
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
 
@@ -436,7 +438,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         start = int(state["step"])
     seqs = prepare_sequences(pseudo_dir if labels == "pseudo" else data, out_dir.parent / "data_cache", tc, labels)
     ds = ClipDataset(seqs, clip_len=tc.clip_len, max_objects=tc.max_objects, image_size=model.config.image_size,
-                     labels=labels, seed=tc.seed)
+                     labels=labels, seed=tc.seed, min_pixels=tc.min_pixels, min_points=tc.min_points)
     csv_path = out_dir / "train_log.csv"
     log_cols = ["step", "lr", "loss", "img_mask", "img_iou", "pts_mask", "pts_iou", "depth", "sec_per_step"]
     if rank == 0 and (start == 0 or not csv_path.is_file()):
@@ -533,7 +535,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
     p.add_argument("--device", default="cpu")
     p.add_argument("--variant", default="sam4d", choices=["sam4d", "camera-only", "lidar-only", "no-ego"])
-    p.add_argument("--image-size", type=int, default=128, help="second input resolution for the ablation, e.g. 192")
+    p.add_argument("--image-size", type=int, default=256, help="model input resolution (the ablation's second one: 128)")
     p.add_argument("--config", choices=["lite", "base"], default="lite")
     p.add_argument("--tiny", action="store_true", help="a very small model (tests, smoke runs)")
     p.add_argument("--no-rerun", action="store_true")

@@ -23,7 +23,7 @@ def seq_dir(tmp_path_factory):
 
 
 def tiny_train_config(**kw):
-    base = dict(steps=4, lr=3e-3, clip_len=3, max_objects=2, ckpt_every=2, image_size=64)
+    base = dict(steps=4, lr=3e-3, clip_len=3, max_objects=2, ckpt_every=2, image_size=64, min_pixels=10, min_points=5)
     base.update(kw)
     return T.TrainConfig(**base)
 
