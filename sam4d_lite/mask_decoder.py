@@ -127,6 +127,11 @@ class ImageUpscaler(nn.Module):
         x = F.gelu(self.up2(x) + feats.s4)
         return x.flatten(2).transpose(1, 2)
 
+    @staticmethod
+    def shape_masks(masks: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
+        """(B, K, 4h*4w) -> (B, K, 4h, 4w) stride-4 logit maps."""
+        return masks.reshape(*masks.shape[:2], *frame.image.s4.shape[-2:])
+
 
 class LidarUpscaler(nn.Module):
     """(B, V16, D) voxel tokens -> (B, N, D/8) per-point embeddings: each finer voxel takes its
@@ -148,13 +153,17 @@ class LidarUpscaler(nn.Module):
         x = self.up2(x)[:, parent4] + lid.s4.feats  # (B, V4, D/8)
         x = F.gelu(self.norm2(x))
         idx = lid.point_to_s4.clamp(min=0)
-        # Out-of-range points get only their own (zero) feature: their logits are set by the model.
         return x[:, idx] + lid.point_feats
+
+    @staticmethod
+    def shape_masks(masks: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
+        """Points outside the encoder's range are never in a mask (a fixed low logit, no gradient)."""
+        return masks.masked_fill(~frame.lidar.point_valid, -20.0)
 
 
 @dataclass
 class DecoderOutput:
-    """Per modality: ``masks`` (B, K, L_m) logits over pixels (L = 4h*4w) or points (L = N),
+    """Per modality: ``masks`` (B, K, 4h, 4w) stride-4 logits over pixels or (B, K, N) over points,
     ``iou`` (B, K) predicted IoU, ``object_score`` (B,) logit; ``mask_tokens`` (B, K, D) the
     decoder's mask tokens for the K returned candidates."""
 
@@ -190,6 +199,9 @@ class MaskDecoder(nn.Module):
             for m in self.modalities
         })
         self.iou_head = nn.ModuleDict({m: MLP(d_model, d_model, self.num_mask_tokens) for m in self.modalities})
+        # RetinaNet's prior init: masks start at p = 0.01 everywhere, so that the first steps of a
+        # from-scratch training do not spend themselves pushing every logit down under the focal loss.
+        self.mask_bias = nn.ParameterDict({m: nn.Parameter(torch.tensor(-4.6)) for m in self.modalities})
         self.score_head = nn.ModuleDict({m: MLP(d_model, d_model, 1) for m in self.modalities})
 
     def forward(self, tokens: dict[str, torch.Tensor], pos: dict[str, torch.Tensor],
@@ -211,7 +223,7 @@ class MaskDecoder(nn.Module):
         for m, part in zip(mods, feat.split(lengths, dim=1)):
             emb = self.upscale[m](part, frame)  # (B, L, D/8)
             hyper = torch.stack([h(mask_tok[:, i]) for i, h in enumerate(self.hyper[m])], dim=1)
-            masks[m] = (hyper @ emb.transpose(1, 2))[:, sel]
+            masks[m] = self.upscale[m].shape_masks((hyper @ emb.transpose(1, 2))[:, sel] + self.mask_bias[m], frame)
             ious[m] = self.iou_head[m](iou_tok)[:, sel]
             scores[m] = self.score_head[m](tok[:, self.modalities.index(m)]).squeeze(-1)
         return DecoderOutput(masks=masks, iou=ious, object_score=scores, mask_tokens=mask_tok[:, sel])

@@ -293,11 +293,6 @@ class SAM4DLite(nn.Module):
         ar = torch.arange(B, device=sparse.device)
         for m in self.modalities:
             logits = dec.masks[m]
-            if m == "img":
-                s4 = frame.image.s4.shape[-2:]
-                logits = logits.reshape(B, logits.shape[1], *s4)
-            else:  # LiDAR points outside the encoder's range get no mask
-                logits = logits.masked_fill(~frame.lidar.point_valid, -20.0)
             best[m] = dec.iou[m].argmax(dim=1)
             all_masks[m] = logits
             masks[m] = logits[ar, best[m]]
@@ -313,13 +308,7 @@ class SAM4DLite(nn.Module):
         B = next(iter(out.masks.values())).shape[0]
         if isinstance(is_prompted, bool):
             is_prompted = [is_prompted] * B
-        probs = {}
-        for m in self.modalities:
-            logit = (masks or {}).get(m, out.masks[m])
-            if m == "img" and logit.shape[-1] != self.config.image_size:
-                logit = F.interpolate(logit[:, None], size=(self.config.image_size,) * 2, mode="bilinear",
-                                      align_corners=False)[:, 0]
-            probs[m] = torch.sigmoid(logit)
+        probs = {m: torch.sigmoid((masks or {}).get(m, out.masks[m])) for m in self.modalities}
         feats = self.memory_encoder(probs, frame)
         for m in self.modalities:
             absent = (out.object_score[m] <= 0).float()[:, None, None]

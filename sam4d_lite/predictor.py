@@ -262,9 +262,7 @@ class SAM4DPredictor:
         return clicks == 1 and not others
 
     def _prev_mask_prompt(self, m: str, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
-        if m == "img":
-            S = self.model.config.image_size
-            return torch.sigmoid(F.interpolate(logits[None, None], size=(S, S), mode="bilinear", align_corners=False)[0, 0])
+        """Previous logits as a dense prompt (the mask downsamplers accept any resolution)."""
         return torch.sigmoid(logits)
 
     def _mask_to_logits(self, m: str, mask: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:

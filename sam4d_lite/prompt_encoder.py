@@ -47,7 +47,7 @@ class LayerNorm2d(nn.Module):
 
 
 class ImageMaskDownsampler(nn.Module):
-    """(B, 1, S, S) mask -> (B, (S/16)^2, D) tokens, by four stride-2 convolutions."""
+    """(B, S, S) mask (any resolution, resized to S) -> (B, (S/16)^2, D) tokens, by four stride-2 convolutions."""
 
     def __init__(self, *, out_dim: int, hidden: tuple[int, ...] = (4, 8, 16, 32)):
         super().__init__()
@@ -59,7 +59,11 @@ class ImageMaskDownsampler(nn.Module):
         self.net = nn.Sequential(*layers)
 
     def forward(self, mask: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
-        x = self.net(mask.unsqueeze(1).float())
+        x = mask.unsqueeze(1).float()
+        S = frame.camera.image_size
+        if x.shape[-2:] != (S, S):  # e.g. stride-4 logits of the decoder, for the memory encoder
+            x = F.interpolate(x, size=(S, S), mode="bilinear", align_corners=False)
+        x = self.net(x)
         return x.flatten(2).transpose(1, 2)
 
 

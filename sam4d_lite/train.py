@@ -429,13 +429,14 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=tc.steps, pct_start=tc.pct_start,
                                                 anneal_strategy="cos", div_factor=10.0, final_div_factor=100.0)
-    start = 0
+    start, train_seconds = 0, 0.0
     if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         torch.set_rng_state(state["torch_rng"])
         start = int(state["step"])
+        train_seconds = float(state.get("train_seconds", 0.0))
     seqs = prepare_sequences(pseudo_dir if labels == "pseudo" else data, out_dir.parent / "data_cache", tc, labels)
     ds = ClipDataset(seqs, clip_len=tc.clip_len, max_objects=tc.max_objects, image_size=model.config.image_size,
                      labels=labels, seed=tc.seed, min_pixels=tc.min_pixels, min_points=tc.min_points)
@@ -471,6 +472,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         sched.step()
         now = time.perf_counter()
         dt, t_last = now - t_last, now
+        train_seconds += dt
         if rank == 0:
             row = {"step": step + 1, "lr": sched.get_last_lr()[0], "loss": float(loss), "sec_per_step": dt, **logs}
             bar.set_postfix(loss=f"{float(loss):.3f}", img=f"{logs.get('img_iou', 0):.2f}",
@@ -488,11 +490,42 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
                 atomic_torch_save({
                     "config": model.config.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "step": step + 1, "torch_rng": torch.get_rng_state(),
-                    "train_config": asdict(tc),
+                    "train_config": asdict(tc), "train_seconds": train_seconds, "peak_rss_mb": peak_rss_mb(),
                 }, ckpt_path)
     if world > 1:
         dist.barrier()
     return ckpt_path, model
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process so far (Linux reports ru_maxrss in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def export_checkpoint(run_dir: str | Path, dest_dir: str | Path | None = None, **info) -> Path:
+    """Ship a run: weights-only checkpoint, training log, curves and a JSON summary into the
+    package's ``checkpoints/`` folder (what ``SAM4DPredictor.from_checkpoint()`` loads)."""
+    import json
+    import shutil
+
+    from .checkpoint import save_model
+    from .predictor import DEFAULT_CHECKPOINT
+
+    run_dir = Path(run_dir)
+    dest_dir = Path(dest_dir) if dest_dir else DEFAULT_CHECKPOINT.parent
+    dest_dir.mkdir(parents=True, exist_ok=True)
+    state = load_checkpoint(run_dir / "last.pt")
+    model = SAM4DLite(config_from_dict(state["config"]))
+    model.load_state_dict(state["model"])
+    summary = {"step": state["step"], "train_seconds": state.get("train_seconds"),
+               "peak_rss_mb": state.get("peak_rss_mb"), "train_config": state.get("train_config"), **info}
+    save_model(dest_dir / DEFAULT_CHECKPOINT.name, model, summary=summary)
+    shutil.copyfile(run_dir / "train_log.csv", dest_dir / "train_log.csv")
+    plot_curves(run_dir / "train_log.csv", dest_dir / "train_curves.png")
+    (dest_dir / "training.json").write_text(json.dumps(summary, indent=2, default=str))
+    return dest_dir / DEFAULT_CHECKPOINT.name
 
 
 def plot_curves(csv_path: str | Path, png_path: str | Path) -> None:
@@ -539,6 +572,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--config", choices=["lite", "base"], default="lite")
     p.add_argument("--tiny", action="store_true", help="a very small model (tests, smoke runs)")
     p.add_argument("--no-rerun", action="store_true")
+    p.add_argument("--export", action="store_true",
+                   help="afterwards, ship OUT/last.pt into the package (sam4d_lite/checkpoints/) with its log and curves")
     for f in fields(TrainConfig):
         if f.type in ("int", "float", int, float) and f.name != "image_size":
             p.add_argument("--" + f.name.replace("_", "-"), type=int if f.type in ("int", int) else float,
@@ -558,6 +593,8 @@ def main(argv: list[str] | None = None) -> None:
     if _dist_info()[0] == 0:
         plot_curves(Path(a.out) / "train_log.csv", Path(a.out) / "train_curves.png")
         print(f"checkpoint: {path}")
+        if a.export:
+            print(f"shipped: {export_checkpoint(a.out)}")
 
 
 def tiny_config(**overrides) -> SAM4DConfig:

@@ -91,16 +91,16 @@ class SinPE2D(nn.Module):
     are still covered by the MLP term, which always fills all d_model channels.
     """
 
-    def __init__(self, *, d_model: int, temperature: float = 10000.0):
+    def __init__(self, *, d_model: int, temperature: float = 10000.0, scale: float = 2 * math.pi):
         super().__init__()
         if d_model < 4:
             raise ValueError(f"`d_model` must be >= 4 for SinPE2D, got {d_model}")
-        self.d_model, self.temperature = d_model, temperature
+        self.d_model, self.temperature, self.scale = d_model, temperature, scale
         self.num_feats = 2 * (d_model // 4)
 
     def forward(self, uv_norm: Tensor) -> Tensor:
         _check_last_dim(uv_norm, 2, "uv_norm")
-        enc = sine_encoding(uv_norm.float(), self.num_feats, self.temperature)
+        enc = sine_encoding(uv_norm.float(), self.num_feats, self.temperature, scale=self.scale)
         return F.pad(enc, (0, self.d_model - enc.shape[-1]))
 
 
@@ -112,11 +112,12 @@ class SinPE3D(nn.Module):
     ``d_model % 6`` channels are zeros, for the reason given in ``SinPE2D``.
     """
 
-    def __init__(self, *, d_model: int, point_range: PointRange, temperature: float = 10000.0):
+    def __init__(self, *, d_model: int, point_range: PointRange, temperature: float = 10000.0,
+                 scale: float = 2 * math.pi):
         super().__init__()
         if d_model < 6:
             raise ValueError(f"`d_model` must be >= 6 for SinPE3D, got {d_model}")
-        self.d_model, self.temperature = d_model, temperature
+        self.d_model, self.temperature, self.scale = d_model, temperature, scale
         self.num_feats = 2 * (d_model // 6)
         lo, span = _range_buffers(point_range)
         self.register_buffer("lo", lo, persistent=False)
@@ -125,7 +126,7 @@ class SinPE3D(nn.Module):
     def forward(self, xyz: Tensor) -> Tensor:
         _check_last_dim(xyz, 3, "xyz")
         xn = (xyz.float() - self.lo) / self.span
-        enc = sine_encoding(xn, self.num_feats, self.temperature)
+        enc = sine_encoding(xn, self.num_feats, self.temperature, scale=self.scale)
         return F.pad(enc, (0, self.d_model - enc.shape[-1]))
 
 
@@ -187,6 +188,12 @@ class UMPE(nn.Module):
       num_octaves: octaves of the MLP's Fourier input; the fastest has period
         range / 2^(num_octaves-1) (5 m in x for the default 80 m range).
       temperature: temperature of the sinusoidal priors (Eq. 1, Eq. 4).
+      periods_2d: (fastest, slowest) period of SinPE2D in image widths. DETR's convention
+        (fastest = one period per image) cannot tell neighbouring stride-16 tokens apart well:
+        trained from scratch, a click then takes hundreds of steps to localise. The default
+        puts the fastest period at 1/8 of the image (two tokens at 256 px / stride 16).
+      periods_3d: (fastest, slowest) period of SinPE3D in metres (default 5 m to ~200 m: a
+        car is 4.5 m long, a stride-16 voxel 4 m).
     """
 
     def __init__(
@@ -198,12 +205,24 @@ class UMPE(nn.Module):
         depth_range: tuple[float, float] = (2.0, 60.0),
         mlp_hidden: int = 128,
         num_octaves: int = 5,
-        temperature: float = 10000.0,
+        temperature: float | None = None,
+        periods_2d: tuple[float, float] = (1 / 8, 4.0),
+        periods_3d: tuple[float, float] = (5.0, 200.0),
     ):
         super().__init__()
         self.d_model = d_model
-        self.sin_pe_2d = SinPE2D(d_model=d_model, temperature=temperature)
-        self.sin_pe_3d = SinPE3D(d_model=d_model, point_range=point_range, temperature=temperature)
+        span_x = float(point_range[0][1] - point_range[0][0])
+
+        def ladder(fast: float, slow: float, num_feats: int) -> tuple[float, float]:
+            # f_j = scale / T^(2j/n), j < n/2: fastest = scale, slowest = scale / T^((n-2)/n).
+            scale = 2 * math.pi / fast
+            T = temperature or (slow / fast) ** (num_feats / max(num_feats - 2, 1))
+            return float(T), scale
+
+        t2, s2 = ladder(periods_2d[0], periods_2d[1], 2 * (d_model // 4))
+        t3, s3 = ladder(periods_3d[0] / span_x, periods_3d[1] / span_x, 2 * (d_model // 6))
+        self.sin_pe_2d = SinPE2D(d_model=d_model, temperature=t2, scale=s2)
+        self.sin_pe_3d = SinPE3D(d_model=d_model, point_range=point_range, temperature=t3, scale=s3)
         self.mlp_3d = MLP3D(
             d_model=d_model, point_range=point_range, hidden=mlp_hidden, num_octaves=num_octaves
         )

@@ -1,0 +1,412 @@
+"""Step 3 of the data engine: cross-modal masklet fusion (paper Sec. 5.1; supp. B.1, "Step 3").
+
+1. **Masks to voxels.** Through each frame's pixel <-> voxel table (step 2) every visible voxel
+   reads the video masklet id of its pixel. Per video (camera) and voxel this counts how often
+   the voxel was observed and how often it was mapped to each masklet; the **vote rate** is
+   their ratio (``vote_rate``).
+2. **Denoising.** The voxels of a masklet are clustered by DBSCAN on their bird's-eye-view (BEV)
+   positions, and the cluster with the highest mean vote rate is kept, the rest dropped as noise:
+   identity swaps leave a second cluster on the other object, ragged edges and pixel-voxel
+   errors leave stray voxels, light spots leave scattered voxels (supp. B.1, Fig. A3's three
+   problems). BEV positions are world positions on the frame where the masklet maps the most
+   voxels (an object's voxels placed by its box there). This kit also drops voxels whose vote
+   rate is below ``min_vote_rate`` before clustering (0 turns that off and is the paper's rule
+   alone): the edge voxels of a masklet are mapped in a minority of their observations.
+3. **Merging across videos.** Masklets of different cameras whose voxel sets overlap strongly
+   (same class, ``|A & B| / min(|A|, |B|) >= merge_threshold``; the overlap coefficient, since two
+   cameras see different sides of an object) become one masklet; a merged voxel's vote rate is
+   the sum of its mapped counts over the sum of its observations in those videos. A voxel claimed
+   by several final masklets goes to the one with the highest vote rate there.
+4. **Voxels to points.** Each LiDAR point of each frame takes the masklet of its voxel (the one
+   holding it, i.e. the nearest voxel centre, ``Reconstruction4D.voxel_of_points``).
+5. **Score and volume.** A masklet's score is the paper's cross-modal IoU: on every image where
+   it is visible, the IoU of the voxels its image mask maps with the visible part of its voxel
+   masklet, averaged over those images. Its volume is its number of voxels. The paper trains on
+   volume > 10 and score > 0.3 and tests on volume > 50 and score > 0.5 (supp. C.1): ``min_score``
+   and ``min_volume`` of ``FusionConfig`` are those options (``FusedMasklet.keep``).
+
+``project_masklets`` is the baseline without steps 2-3: LiDAR labels by projecting each point
+into the video masks (SAM2 + projection).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from ..geometry import project
+
+__all__ = ["FusedMasklet", "FusionConfig", "FusionResult", "dbscan", "fuse_masklets", "project_masklets",
+           "select_main_cluster", "vote_rate"]
+
+
+def vote_rate(voxel_ids: np.ndarray, in_mask: np.ndarray, num_voxels: int) -> np.ndarray:
+    """The vote rate of supp. B.1 "Step 3": per voxel, times mapped to the object / times observed.
+
+    Arguments:
+      voxel_ids: (n,) int, the voxel of each observation (one visible voxel in one image).
+      in_mask: (n,) bool, whether that observation's pixel is in the object's mask.
+      num_voxels: V, the length of the result.
+
+    Returns (V,) float64 in [0, 1]; 0 for a voxel never observed.
+    """
+    v = np.asarray(voxel_ids)
+    m = np.asarray(in_mask)
+    if v.ndim != 1 or m.shape != v.shape:
+        raise ValueError(f"voxel_ids and in_mask must be 1-D of the same length, got {v.shape} and {m.shape}")
+    if len(v) and (v.min() < 0 or v.max() >= num_voxels):
+        raise ValueError(f"voxel_ids must be in [0, num_voxels={num_voxels}), got range [{v.min()}, {v.max()}]")
+    observed = np.bincount(v, minlength=num_voxels).astype(np.float64)
+    mapped = np.bincount(v, weights=m.astype(np.float64), minlength=num_voxels)
+    return np.divide(mapped, observed, out=np.zeros(num_voxels), where=observed > 0)
+
+
+def dbscan(points: np.ndarray, *, eps: float, min_samples: int, weights: np.ndarray | None = None) -> np.ndarray:
+    """DBSCAN (Ester et al., 1996): (n,) cluster labels, -1 for noise.
+
+    A point is a core point when the weight of its ``eps``-neighbourhood (itself included) is at
+    least ``min_samples``; clusters are the connected components of core points, and a border
+    point joins the cluster of its lowest-index core neighbour. Clusters are numbered in order of
+    their lowest-index point, so the labels are deterministic.
+
+    Arguments:
+      points: (n, d) positions.
+      eps: neighbourhood radius.
+      min_samples: neighbourhood weight of a core point.
+      weights: (n,) weight of each point (a BEV cell standing for several voxels); default 1.
+    """
+    X = np.asarray(points, np.float64)
+    n = len(X)
+    if not eps > 0:
+        raise ValueError(f"eps must be > 0, got {eps!r}")
+    if min_samples < 1:
+        raise ValueError(f"min_samples must be >= 1, got {min_samples!r}")
+    if n == 0:
+        return np.zeros(0, np.int64)
+    w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
+    pairs = cKDTree(X).query_pairs(eps, output_type="ndarray")
+    i, j = (pairs[:, 0], pairs[:, 1]) if len(pairs) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    density = w + np.bincount(i, weights=w[j], minlength=n) + np.bincount(j, weights=w[i], minlength=n)
+    core = density >= min_samples
+    cc = core[i] & core[j]
+    graph = coo_matrix((np.ones(int(cc.sum())), (i[cc], j[cc])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    labels = np.where(core, comp, -1)
+    # border points: the lowest-index core neighbour
+    ii, jj = np.concatenate([i, j]), np.concatenate([j, i])
+    b = ~core[ii] & core[jj]
+    if b.any():
+        order = np.lexsort((jj[b], ii[b]))
+        bi, bj = ii[b][order], jj[b][order]
+        first = np.unique(bi, return_index=True)[1]
+        labels[bi[first]] = labels[bj[first]]
+    # renumber by lowest-index member
+    out = np.full(n, -1, np.int64)
+    seen: dict[int, int] = {}
+    for k in np.flatnonzero(labels >= 0):
+        out[k] = seen.setdefault(int(labels[k]), len(seen))
+    return out
+
+
+def select_main_cluster(xy: np.ndarray, rates: np.ndarray, *, eps: float, min_samples: int) -> np.ndarray:
+    """(n,) bool: the voxels of the DBSCAN cluster (on BEV positions ``xy``) with the highest mean
+    vote rate. Voxels sharing a BEV cell (a vertical column) are clustered once, weighted.
+
+    Arguments:
+      xy: (n, 2) BEV positions of a masklet's voxels.
+      rates: (n,) their vote rates.
+      eps: DBSCAN radius in metres.
+      min_samples: DBSCAN core weight in voxels.
+    """
+    xy = np.asarray(xy, np.float64)
+    rates = np.asarray(rates, np.float64)
+    if len(xy) != len(rates):
+        raise ValueError(f"xy and rates must have the same length, got {len(xy)} and {len(rates)}")
+    keep = np.zeros(len(xy), bool)
+    if len(xy) == 0:
+        return keep
+    cells, inverse, counts = np.unique(np.round(xy, 4), axis=0, return_inverse=True, return_counts=True)
+    lab = dbscan(cells, eps=eps, min_samples=min_samples, weights=counts)[inverse.ravel()]
+    if (lab < 0).all():
+        return keep
+    ok = lab >= 0
+    k = int(lab.max()) + 1
+    mean = np.bincount(lab[ok], weights=rates[ok], minlength=k) / np.maximum(np.bincount(lab[ok], minlength=k), 1)
+    return lab == int(np.argmax(mean))
+
+
+@dataclass(kw_only=True)
+class FusionConfig:
+    """Options of step 3.
+
+    Arguments:
+      min_vote_rate: voxels mapped to a masklet in fewer than this share of their observations
+        are dropped before clustering (0 = the paper's cluster selection alone).
+      dbscan_eps: DBSCAN radius on BEV positions, metres.
+      dbscan_min_samples: DBSCAN core weight, in voxels.
+      merge_threshold: overlap coefficient above which masklets of two cameras are merged.
+      min_score, min_volume: the paper's filter (supp. C.1: train 0.3 / 10, test 0.5 / 50); the
+        engine labels every masklet and records these so that consumers filter (``keep``).
+    """
+
+    min_vote_rate: float = 0.5
+    dbscan_eps: float = 1.0
+    dbscan_min_samples: int = 3
+    merge_threshold: float = 0.5
+    min_score: float = 0.3
+    min_volume: int = 10
+
+    def __post_init__(self):
+        for name in ("min_vote_rate", "merge_threshold", "min_score"):
+            if not 0.0 <= getattr(self, name) <= 1.0:
+                raise ValueError(f"FusionConfig.{name} must be in [0, 1], got {getattr(self, name)!r}")
+        if not self.dbscan_eps > 0 or self.dbscan_min_samples < 1 or self.min_volume < 0:
+            raise ValueError("FusionConfig: dbscan_eps must be > 0, dbscan_min_samples >= 1, min_volume >= 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class FusedMasklet:
+    """One final masklet: its id, class, the video masklets merged into it, its voxels (the
+    ones it owns) and the paper's score and volume, and the frames where it has pixels / points."""
+
+    id: int
+    class_id: int
+    members: list[int]
+    cameras: list[str]
+    voxels: np.ndarray
+    score: float
+    volume: int
+    dynamic: bool
+    frames_img: list[int] = field(default_factory=list)
+    frames_pts: list[int] = field(default_factory=list)
+    voxels_before_filter: int = 0
+
+    def keep(self, *, min_score: float = 0.3, min_volume: int = 10) -> bool:
+        """The paper's filter (supp. C.1): score and volume at least these."""
+        return self.score >= min_score and self.volume >= min_volume
+
+    def to_json(self) -> dict:
+        frames = sorted(set(self.frames_img) | set(self.frames_pts))
+        return {"id": int(self.id), "class_id": int(self.class_id), "score": round(float(self.score), 4),
+                "volume": int(self.volume), "frames": frames, "frames_img": list(self.frames_img),
+                "frames_pts": list(self.frames_pts), "cameras": list(self.cameras),
+                "members": [int(m) for m in self.members], "dynamic": bool(self.dynamic)}
+
+
+@dataclass
+class FusionResult:
+    """Step 3's output: the final masklets, the owner of every voxel (0 = none), the final id of
+    every video masklet, and per frame the LiDAR point labels."""
+
+    masklets: list[FusedMasklet]
+    voxel_owner: np.ndarray
+    image_to_fused: dict[int, int]
+    point_labels: list[np.ndarray]
+
+    def by_id(self) -> dict[int, FusedMasklet]:
+        return {m.id: m for m in self.masklets}
+
+
+class _UnionFind:
+    def __init__(self, n: int):
+        self.p = list(range(n))
+
+    def find(self, a: int) -> int:
+        while self.p[a] != a:
+            self.p[a] = self.p[self.p[a]]
+            a = self.p[a]
+        return a
+
+    def union(self, a: int, b: int) -> None:
+        a, b = self.find(a), self.find(b)
+        if a != b:
+            self.p[max(a, b)] = min(a, b)
+
+
+def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: FusionConfig | None = None,
+                  progress: bool = False) -> FusionResult:
+    """Steps 3.1-3.5 of the module docstring.
+
+    Arguments:
+      sequence: the sequence (its LiDAR points and boxes give the point labels).
+      recon: its ``Reconstruction4D`` (step 2).
+      videos: ``{camera: VideoMasklets}`` (step 1); masklet ids are unique across cameras.
+      tables: ``{camera: [MappingTable per frame]}`` (step 2).
+      config: the fusion options.
+      progress: show a progress bar.
+    """
+    cfg = config or FusionConfig()
+    V = recon.num_voxels
+    cams = list(videos)
+    for c in cams:
+        if c not in tables or len(tables[c]) != sequence.num_frames:
+            raise ValueError(f"tables: need one MappingTable per frame for camera {c!r}")
+    class_of = {i: k for v in videos.values() for i, k in v.class_of.items()}
+    camera_of = {i: c for c, v in videos.items() for i in v.class_of}
+    # 3.1 observations: (voxel, masklet id at its pixel, frame) for every camera
+    obs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    observed: dict[str, np.ndarray] = {}
+    for c in cams:
+        vids, labs, tt = [], [], []
+        for tab in tables[c]:
+            vids.append(tab.voxel_ids)
+            labs.append(videos[c].labels[tab.frame].ravel()[tab.pixels])
+            tt.append(np.full(len(tab.voxel_ids), tab.frame, np.int32))
+        obs[c] = (np.concatenate(vids), np.concatenate(labs), np.concatenate(tt))
+        observed[c] = np.bincount(obs[c][0], minlength=V)
+    # per video masklet: its voxels, mapped counts, reference frame
+    voxel_sets: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (voxels, mapped counts)
+    before: dict[int, int] = {}
+    ids_all = sorted(class_of)
+    it = ids_all
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(ids_all, desc="step 3 fusion", unit="masklet")
+    grouped = {}
+    for c in cams:
+        vids, labs, tt = obs[c]
+        sel = labs > 0
+        key = labs[sel].astype(np.int64) * max(V, 1) + vids[sel]
+        uk, cnt = np.unique(key, return_counts=True)
+        mid = uk // max(V, 1)
+        bounds = np.searchsorted(mid, np.unique(mid))
+        bounds = np.append(bounds, len(mid))
+        ref_frames = {}
+        if sel.any():
+            fk = labs[sel].astype(np.int64) * (sequence.num_frames + 1) + tt[sel]
+            ufk, fcnt = np.unique(fk, return_counts=True)
+            for m in np.unique(ufk // (sequence.num_frames + 1)):
+                s = ufk // (sequence.num_frames + 1) == m
+                ref_frames[int(m)] = int(ufk[s][np.argmax(fcnt[s])] % (sequence.num_frames + 1))
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            m = int(mid[a])
+            grouped[m] = (uk[a:b] % max(V, 1), cnt[a:b], ref_frames[m])
+    for m in it:
+        if m not in grouped:
+            voxel_sets[m] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+            before[m] = 0
+            continue
+        vox, cnt, t_ref = grouped[m]
+        before[m] = len(vox)
+        rate = cnt / observed[camera_of[m]][vox]
+        ok = rate >= cfg.min_vote_rate
+        vox, cnt, rate = vox[ok], cnt[ok], rate[ok]
+        # 3.2 the main BEV cluster
+        xy = recon.world_positions(vox, t_ref)[:, :2]
+        main = select_main_cluster(xy, rate, eps=cfg.dbscan_eps, min_samples=cfg.dbscan_min_samples)
+        voxel_sets[m] = (vox[main], cnt[main])
+    # 3.3 merge masklets of different cameras that overlap strongly
+    idx = {m: k for k, m in enumerate(ids_all)}
+    rows = np.concatenate([np.full(len(voxel_sets[m][0]), idx[m]) for m in ids_all]) if ids_all else np.zeros(0, int)
+    cols = np.concatenate([voxel_sets[m][0] for m in ids_all]) if ids_all else np.zeros(0, int)
+    uf = _UnionFind(len(ids_all))
+    if len(rows) and len(cams) > 1:
+        A = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(ids_all), V))
+        inter = (A @ A.T).tocoo()
+        size = np.asarray(A.sum(1)).ravel()
+        for a, b, n in zip(inter.row, inter.col, inter.data):
+            ma, mb = ids_all[a], ids_all[b]
+            if a < b and camera_of[ma] != camera_of[mb] and class_of[ma] == class_of[mb]:
+                if n / min(size[a], size[b]) >= cfg.merge_threshold:
+                    uf.union(a, b)
+    groups: dict[int, list[int]] = {}
+    for m in ids_all:
+        groups.setdefault(uf.find(idx[m]), []).append(m)
+    fused_members = [groups[r] for r in sorted(groups)]
+    image_to_fused = {m: f + 1 for f, members in enumerate(fused_members) for m in members}
+    # merged vote rates, then one owner per voxel (highest rate)
+    fid, fvox, frate = [], [], []
+    for f, members in enumerate(fused_members, start=1):
+        vs = np.concatenate([voxel_sets[m][0] for m in members])
+        if len(vs) == 0:
+            continue
+        cs = np.concatenate([voxel_sets[m][1] for m in members])
+        u, inv = np.unique(vs, return_inverse=True)
+        mapped = np.bincount(inv.ravel(), weights=cs, minlength=len(u))
+        seen = sum(observed[c][u] for c in sorted({camera_of[m] for m in members}))
+        fid.append(np.full(len(u), f))
+        fvox.append(u)
+        frate.append(mapped / np.maximum(seen, 1))
+    owner = np.zeros(V, np.int64)
+    if fid:
+        fid_a, fvox_a, frate_a = np.concatenate(fid), np.concatenate(fvox), np.concatenate(frate)
+        order = np.lexsort((fid_a, -frate_a, fvox_a))
+        first = np.unique(fvox_a[order], return_index=True)[1]
+        owner[fvox_a[order][first]] = fid_a[order][first]
+    nf = len(fused_members)
+    # 3.5 cross-modal IoU per image, averaged
+    lut = np.zeros(max(ids_all, default=0) + 1, np.int64)
+    for m, f in image_to_fused.items():
+        lut[m] = f
+    iou_sum, iou_n = np.zeros(nf + 1), np.zeros(nf + 1)
+    frames_img: list[set] = [set() for _ in range(nf + 1)]
+    for c in cams:
+        for tab in tables[c]:
+            fl = lut[videos[c].labels[tab.frame].ravel()[tab.pixels]]
+            ow = owner[tab.voxel_ids]
+            a = np.bincount(fl, minlength=nf + 1)
+            b = np.bincount(ow, minlength=nf + 1)
+            ab = np.bincount(fl[fl == ow], minlength=nf + 1)
+            union = a + b - ab
+            vis = union > 0
+            vis[0] = False
+            iou_sum[vis] += ab[vis] / union[vis]
+            iou_n[vis] += 1
+        for t in range(sequence.num_frames):
+            for f in np.unique(lut[np.unique(videos[c].labels[t])]):
+                frames_img[int(f)].add(t)
+    score = np.divide(iou_sum, iou_n, out=np.zeros(nf + 1), where=iou_n > 0)
+    # 3.4 voxels to points
+    point_labels, frames_pts = [], [set() for _ in range(nf + 1)]
+    for t, fr in enumerate(sequence.frames):
+        vox = recon.voxel_of_points(t, fr.points, fr.boxes)
+        lab = np.where(vox >= 0, owner[np.maximum(vox, 0)], 0).astype(np.int32)
+        point_labels.append(lab)
+        for f in np.unique(lab):
+            frames_pts[int(f)].add(t)
+    volume = np.bincount(owner, minlength=nf + 1)
+    dyn_comp = np.concatenate([[False], recon.dynamic])
+    on_dyn = np.bincount(owner, weights=dyn_comp[recon.component].astype(np.float64), minlength=nf + 1)
+    masklets = []
+    for f, members in enumerate(fused_members, start=1):
+        masklets.append(FusedMasklet(
+            id=f, class_id=class_of[members[0]], members=list(members),
+            cameras=sorted({camera_of[m] for m in members}), voxels=np.flatnonzero(owner == f),
+            score=float(score[f]), volume=int(volume[f]), dynamic=bool(on_dyn[f] > 0.5 * max(volume[f], 1)),
+            frames_img=sorted(frames_img[f]), frames_pts=sorted(frames_pts[f]),
+            voxels_before_filter=int(sum(before[m] for m in members))))
+    return FusionResult(masklets=masklets, voxel_owner=owner, image_to_fused=image_to_fused,
+                        point_labels=point_labels)
+
+
+def project_masklets(sequence, videos: dict, *, extrinsics: dict[str, np.ndarray] | None = None) -> list[np.ndarray]:
+    """The baseline without 4D fusion: each LiDAR point takes the video masklet id of the pixel
+    it projects to (the first camera that has one), with no occlusion test.
+
+    Arguments:
+      sequence: the sequence.
+      videos: ``{camera: VideoMasklets}``.
+      extrinsics: ``{camera: camera_to_lidar}`` to project with (default: the sequence's).
+    """
+    out = []
+    for t, fr in enumerate(sequence.frames):
+        pts = np.asarray(fr.points, np.float64)
+        lab = np.zeros(len(pts), np.int32)
+        for c, vid in videos.items():
+            cam = sequence.cameras[c]
+            c2l = cam.camera_to_lidar if extrinsics is None else extrinsics[c]
+            uv, z = project(pts, cam.K, c2l)
+            pix = np.rint(uv).astype(np.int64)
+            ok = (z > 0) & (pix[:, 0] >= 0) & (pix[:, 0] < cam.width) & (pix[:, 1] >= 0) & (pix[:, 1] < cam.height)
+            ok &= lab == 0
+            lab[ok] = vid.labels[t][pix[ok, 1], pix[ok, 0]]
+        out.append(lab)
+    return out
