@@ -27,7 +27,7 @@ from sam4d_lite import notebook as nb
 from sam4d_lite.cli import choose_car, pick_click
 from sam4d_lite.exercises import check
 from sam4d_lite.metrics import iou
-from sam4d_lite.viz import bev_image, mask_annotation_context, overlay_masks, save_strip
+from sam4d_lite.viz import bev_image, log_masks, mask_annotation_context, overlay_masks, save_strip
 
 args = nb.start("00_tour", __doc__)
 NUM_FRAMES = 5 if args.quick else 30
@@ -43,8 +43,12 @@ t0 = time.perf_counter()
 seq = generate_sequence(SceneConfig(seed=3000, num_frames=NUM_FRAMES))
 fr0 = seq.frames[0]
 print(f"{seq.num_frames} frames at {seq.frame_rate_hz:g} Hz generated in {time.perf_counter() - t0:.1f} s")
-print(f"cameras {list(seq.cameras)}: {fr0.images[CAMERA].shape[1]}x{fr0.images[CAMERA].shape[0]} RGB + depth + ids")
-print(f"LiDAR {seq.lidar.name}: {len(fr0.points)} points in frame 0, {len(seq.instances)} instances in the scene")
+print(
+    f"cameras {list(seq.cameras)}: {fr0.images[CAMERA].shape[1]}x{fr0.images[CAMERA].shape[0]} RGB + depth + ids"
+)
+print(
+    f"LiDAR {seq.lidar.name}: {len(fr0.points)} points in frame 0, {len(seq.instances)} instances in the scene"
+)
 counts = {}
 for inst in seq.instances:
     counts[seq.class_name(inst.class_id)] = counts.get(seq.class_name(inst.class_id), 0) + 1
@@ -71,14 +75,20 @@ except RuntimeError:  # a scene without a big car: take the largest instance see
 
     car = select_objects(seq, CAMERA)[0].obj_id
 u, v = pick_click(fr0.instance_maps[CAMERA], car)
-print(f"target: instance {car} ({seq.class_name(seq.instance(car).class_id)}); click at pixel ({u:.0f}, {v:.0f})")
+print(
+    f"target: instance {car} ({seq.class_name(seq.instance(car).class_id)}); click at pixel ({u:.0f}, {v:.0f})"
+)
 state = predictor.init_state(seq, camera=CAMERA)
-_, obj_ids, logits = predictor.add_new_points_or_box(state, frame_idx=0, obj_id=car, points=[[u, v]], labels=[1])
+_, obj_ids, logits = predictor.add_new_points_or_box(
+    state, frame_idx=0, obj_id=car, points=[[u, v]], labels=[1]
+)
 gt_img, gt_pts = fr0.instance_maps[CAMERA] == car, fr0.point_instance == car
 img0, pts0 = (logits["img"][0] > 0).numpy(), (logits["pts"][0] > 0).numpy()
 print(f"frame 0: image IoU {100 * iou(img0, gt_img):.1f}%  (the modality clicked)")
 print(f"frame 0: LiDAR IoU {100 * iou(pts0, gt_pts):.1f}%  (the other modality: cross-modal)")
-rr.log("world/ego", mask_annotation_context(rr, [car]), static=True)
+# the predicted mask says "object slot 1"; its colour and label live next to it (not on world/ego, where
+# they would hide the class colours of the LiDAR points and boxes)
+rr.log(f"world/ego/{CAMERA}/image/pred_mask", mask_annotation_context(rr, [car]), static=True)
 rr.log(f"world/ego/{CAMERA}/image/click", rr.Points2D([[u, v]], radii=4, colors=[255, 255, 0]), static=True)
 
 # %% Propagation. `propagate_in_video` walks the sequence; each frame attends to the memory of
@@ -91,18 +101,29 @@ for t, obj_ids, logits in predictor.propagate_in_video(state):
     fr = seq.frames[t]
     img_m, pts_m = (logits["img"] > 0).numpy(), (logits["pts"] > 0).numpy()
     g_img, g_pts = fr.instance_maps[CAMERA] == car, fr.point_instance == car
-    rows.append({"frame": t, "image IoU %": 100 * iou(img_m[0], g_img), "LiDAR IoU %": 100 * iou(pts_m[0], g_pts),
-                 "true pixels": int(g_img.sum()), "true points": int(g_pts.sum())})
-    nb.log_prediction(seq, t, CAMERA, obj_ids, img_m, pts_m)
+    rows.append(
+        {
+            "frame": t,
+            "image IoU %": 100 * iou(img_m[0], g_img),
+            "LiDAR IoU %": 100 * iou(pts_m[0], g_pts),
+            "true pixels": int(g_img.sum()),
+            "true points": int(g_pts.sum()),
+        }
+    )
+    log_masks(rr, seq, t, CAMERA, obj_ids, img_m, pts_m)
     if t % max(1, NUM_FRAMES // 3) == 0 and len(tiles) < 8:
-        tiles += [overlay_masks(fr.images[CAMERA], img_m, gt=g_img[None]),
-                  bev_image(fr.points, pts_m, gt=g_pts[None], size=fr.images[CAMERA].shape[0])]
+        tiles += [
+            overlay_masks(fr.images[CAMERA], img_m, gt=g_img[None]),
+            bev_image(fr.points, pts_m, gt=g_pts[None], size=fr.images[CAMERA].shape[0]),
+        ]
         labels += [f"frame {t} camera", f"frame {t} LiDAR BEV"]
 dt = time.perf_counter() - t0
 nb.print_table(rows, fmt=".1f")
 vis = [r for r in rows if r["true pixels"] > 0]
-print(f"mean over frames where the car is visible: image {np.mean([r['image IoU %'] for r in vis]):.1f}%, "
-      f"LiDAR {np.mean([r['LiDAR IoU %'] for r in rows if r['true points'] > 0]):.1f}%")
+print(
+    f"mean over frames where the car is visible: image {np.mean([r['image IoU %'] for r in vis]):.1f}%, "
+    f"LiDAR {np.mean([r['LiDAR IoU %'] for r in rows if r['true points'] > 0]):.1f}%"
+)
 print(f"{1000 * dt / len(rows):.0f} ms per frame on this CPU (encoders included)")
 if not trained:
     print("(untrained model: these IoUs are what chance gives)")

@@ -39,12 +39,16 @@ cfg = SceneConfig(seed=3, num_frames=NUM_FRAMES, cameras=CAMERAS)
 nb.section("layout")
 builder = SceneBuilder(cfg)
 street = builder.street
-print(f"street x in [{street.x_min:.0f}, {street.x_max:.0f}] m, {street.num_lanes} lanes at y = {street.lane_y.tolist()}"
-      f" (directions {street.lane_dir.astype(int).tolist()}), curb at |y| = {street.road_half:.2f} m, "
-      f"crosswalks at x = {[round(x, 1) for x in street.crosswalk_x]}")
+print(
+    f"street x in [{street.x_min:.0f}, {street.x_max:.0f}] m, {street.num_lanes} lanes at y = {street.lane_y.tolist()}"
+    f" (directions {street.lane_dir.astype(int).tolist()}), curb at |y| = {street.road_half:.2f} m, "
+    f"crosswalks at x = {[round(x, 1) for x in street.crosswalk_x]}"
+)
 per_class = {}
 for inst in builder.instances:
-    row = per_class.setdefault(CLASSES[inst.class_id].name, {"class": CLASSES[inst.class_id].name, "static": 0, "moving": 0})
+    row = per_class.setdefault(
+        CLASSES[inst.class_id].name, {"class": CLASSES[inst.class_id].name, "static": 0, "moving": 0}
+    )
     row["moving" if inst.dynamic else "static"] += 1
 nb.print_table(list(per_class.values()))
 r = builder.renderer
@@ -53,8 +57,13 @@ tri = r.static_scene_triangles
 verts = r.static_scene_vertices[tri.reshape(-1)]
 colors = np.repeat(color_lut()[r.tab_semantic[: r.n_static]], 3, axis=0)
 rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
-rr.log("world/static_mesh", rr.Mesh3D(vertex_positions=verts, triangle_indices=np.arange(len(verts)).reshape(-1, 3),
-                                      vertex_colors=colors), static=True)
+rr.log(
+    "world/static_mesh",
+    rr.Mesh3D(
+        vertex_positions=verts, triangle_indices=np.arange(len(verts)).reshape(-1, 3), vertex_colors=colors
+    ),
+    static=True,
+)
 print(f"static world: {r.n_static} triangles; moving objects: {r.n_dyn} triangles, re-posed every frame")
 
 # %% Agents. Parked cars and cones stand still; moving cars keep their lane at their own speed,
@@ -66,8 +75,10 @@ times = np.arange(NUM_FRAMES) / cfg.frame_rate_hz
 poses = np.stack([builder.actor_poses(t) for t in times])  # (T, A, 4, 4) object-to-world
 moving = [k for k, a in enumerate(builder.actors) if a.dynamic]
 speeds = [float(np.hypot(*builder.actors[k].trajectory.velocity)) for k in moving]
-print(f"{len(builder.actors)} movable objects, {len(moving)} moving, speeds {min(speeds, default=0):.1f}"
-      f"-{max(speeds, default=0):.1f} m/s; ego at {cfg.ego_speed_mps} m/s")
+print(
+    f"{len(builder.actors)} movable objects, {len(moving)} moving, speeds {min(speeds, default=0):.1f}"
+    f"-{max(speeds, default=0):.1f} m/s; ego at {cfg.ego_speed_mps} m/s"
+)
 rr.log("world/trajectories", rr.LineStrips3D([poses[:, k, :3, 3] for k in moving], radii=0.05), static=True)
 ego_path = np.stack([builder.ego.pose(t)[:3, 3] for t in times])
 rr.log("world/ego_path", rr.LineStrips3D([ego_path], radii=0.1, colors=[255, 200, 0]), static=True)
@@ -80,9 +91,13 @@ print(f"ego moves {np.linalg.norm(ego_path[-1] - ego_path[0]):.1f} m over the se
 # pixel and every LiDAR beam.
 nb.section("sensors")
 for name, cam in builder.cameras.items():
-    print(f"{name}: {cam.width}x{cam.height}, fx = {cam.K[0, 0]:.1f} px, at {cam.camera_to_lidar[:3, 3].round(2).tolist()} m")
-print(f"LiDAR {builder.lidar.name}: {builder.lidar.channels} beams over {builder.lidar.vertical_fov_deg} deg, "
-      f"{cfg.lidar_columns} columns, range {builder.lidar.max_range_m} m")
+    print(
+        f"{name}: {cam.width}x{cam.height}, fx = {cam.K[0, 0]:.1f} px, at {cam.camera_to_lidar[:3, 3].round(2).tolist()} m"
+    )
+print(
+    f"LiDAR {builder.lidar.name}: {builder.lidar.channels} beams over {builder.lidar.vertical_fov_deg} deg, "
+    f"{cfg.lidar_columns} columns, range {builder.lidar.max_range_m} m"
+)
 print(f"rays per frame: {r.num_rays} ({r.num_rays - len(r.lidar_dirs)} camera + {len(r.lidar_dirs)} LiDAR)")
 
 # %% Ray casting. open3d's RaycastingScene answers "first triangle hit, and at what distance" for
@@ -96,8 +111,15 @@ rows = []
 for i in range(NUM_FRAMES):
     cast0, t0 = r.cast_seconds, time.perf_counter()
     seq.frames.append(builder.frame(i))
-    rows.append({"frame": i, "ms total": 1000 * (time.perf_counter() - t0), "ms casting": 1000 * (r.cast_seconds - cast0),
-                 "rays into movers %": 100 * r.dynamic_rays / r.num_rays, "LiDAR points": len(seq.frames[-1].points)})
+    rows.append(
+        {
+            "frame": i,
+            "ms total": 1000 * (time.perf_counter() - t0),
+            "ms casting": 1000 * (r.cast_seconds - cast0),
+            "rays into movers %": 100 * r.dynamic_rays / r.num_rays,
+            "LiDAR points": len(seq.frames[-1].points),
+        }
+    )
 nb.print_table(rows, fmt=".1f")
 log_sequence(seq)
 
@@ -116,18 +138,28 @@ ok = (z > 1) & (px[:, 0] >= 0) & (px[:, 0] < cam.width) & (px[:, 1] >= 0) & (px[
 d_img = fr.depths["FRONT"][px[ok, 1], px[ok, 0]]
 same_surface = np.abs(d_img - z[ok]) < 0.1
 agree = fr.instance_maps["FRONT"][px[ok, 1], px[ok, 0]][same_surface] == fr.point_instance[ok][same_surface]
-print(f"{ok.sum()} LiDAR points fall in the FRONT image; {same_surface.sum()} on the surface the camera sees; "
-      f"instance ids agree for {100 * agree.mean():.2f}% of them")
+print(
+    f"{ok.sum()} LiDAR points fall in the FRONT image; {same_surface.sum()} on the surface the camera sees; "
+    f"instance ids agree for {100 * agree.mean():.2f}% of them"
+)
 pts_seen = fr.points[ok][same_surface].astype(np.float64)
-back = lift(uv[ok][same_surface], d_img[same_surface], cam.K, cam.camera_to_lidar)  # the pixel's depth, lifted
+back = lift(
+    uv[ok][same_surface], d_img[same_surface], cam.K, cam.camera_to_lidar
+)  # the pixel's depth, lifted
 err = np.linalg.norm(back - pts_seen, axis=1)
-print(f"a LiDAR point vs its pixel's depth lifted back to 3D: {100 * np.median(err):.1f} cm apart (median), "
-      f"{100 * np.percentile(err, 95):.1f} cm (95th percentile)")
+print(
+    f"a LiDAR point vs its pixel's depth lifted back to 3D: {100 * np.median(err):.1f} cm apart (median), "
+    f"{100 * np.percentile(err, 95):.1f} cm (95th percentile)"
+)
 vv, uu = np.nonzero(fr.depths["FRONT"] > 0)
-pseudo = lift(np.stack([uu, vv], 1).astype(np.float64), fr.depths["FRONT"][vv, uu], cam.K, cam.camera_to_lidar)
+pseudo = lift(
+    np.stack([uu, vv], 1).astype(np.float64), fr.depths["FRONT"][vv, uu], cam.K, cam.camera_to_lidar
+)
 dist, _ = cKDTree(pseudo).query(pts_seen)
-print(f"the whole depth image lifted: {len(pseudo)} points; each seen LiDAR point has one within "
-      f"{100 * np.median(dist):.1f} cm (median): one surface, two samplings")
+print(
+    f"the whole depth image lifted: {len(pseudo)} points; each seen LiDAR point has one within "
+    f"{100 * np.median(dist):.1f} cm (median): one surface, two samplings"
+)
 rr.set_time("frame", sequence=0)
 rr.log("world/ego/lifted_depth", rr.Points3D(pseudo[::4], colors=fr.images["FRONT"][vv, uu][::4], radii=0.03))
 

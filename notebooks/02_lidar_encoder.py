@@ -47,12 +47,19 @@ vox = voxelize(points, VOXEL, RANGE)
 dt = time.perf_counter() - t0
 cells = int(vox.grid_size.prod())
 inside = vox.point_to_voxel >= 0
-print(f"{len(points)} points -> {vox.num_voxels} occupied voxels of {VOXEL} m in a {vox.grid_size.tolist()} grid "
-      f"({cells / 1e6:.1f} M cells): {100 * vox.num_voxels / cells:.3f}% occupied; {dt * 1000:.1f} ms")
-print(f"{int((~inside).sum())} points outside the range; {inside.sum() / vox.num_voxels:.2f} points per voxel on average")
+print(
+    f"{len(points)} points -> {vox.num_voxels} occupied voxels of {VOXEL} m in a {vox.grid_size.tolist()} grid "
+    f"({cells / 1e6:.1f} M cells): {100 * vox.num_voxels / cells:.3f}% occupied; {dt * 1000:.1f} ms"
+)
+print(
+    f"{int((~inside).sum())} points outside the range; {inside.sum() / vox.num_voxels:.2f} points per voxel on average"
+)
 near = (vox.centres().norm(dim=1) < 15).numpy()
-rr.log("world/voxels", rr.Boxes3D(centers=vox.centres()[near].numpy(), half_sizes=[[VOXEL / 2] * 3],
-                                  colors=[60, 160, 230]), static=True)
+rr.log(
+    "world/voxels",
+    rr.Boxes3D(centers=vox.centres()[near].numpy(), half_sizes=[[VOXEL / 2] * 3], colors=[60, 160, 230]),
+    static=True,
+)
 
 # %% Kernel maps. A 3x3x3 convolution at voxel o reads the voxels o + d for the 27 offsets d. With
 # hashed coordinates, "which row holds o + d?" is one batched lookup for all voxels and offsets
@@ -67,10 +74,17 @@ t0 = time.perf_counter()
 nbr = x.lookup_offsets(offs)
 print(f"kernel map {tuple(nbr.shape)} built in {1000 * (time.perf_counter() - t0):.1f} ms")
 filled = (nbr >= 0).sum(1).float()
-print(f"occupied neighbours per voxel: mean {filled.mean():.1f} of 27 (a LiDAR scan is made of surfaces, "
-      f"so a voxel sees ~9 of its 27 neighbours, not 27)")
+print(
+    f"occupied neighbours per voxel: mean {filled.mean():.1f} of 27 (a LiDAR scan is made of surfaces, "
+    f"so a voxel sees ~9 of its 27 neighbours, not 27)"
+)
 pairs = KernelMap(nbr, vox.num_voxels).pairs()
-nb.print_table([{"offset d": tuple(offs[k].tolist()), "pairs": len(pairs[k][0])} for k in (0, 4, 10, 12, 13, 14, 16, 22, 26)])
+nb.print_table(
+    [
+        {"offset d": tuple(offs[k].tolist()), "pairs": len(pairs[k][0])}
+        for k in (0, 4, 10, 12, 13, 14, 16, 22, 26)
+    ]
+)
 plt = nb.matplotlib()
 fig, ax = plt.subplots(figsize=(5, 3))
 ax.hist(filled.numpy(), bins=np.arange(1, 29) - 0.5)
@@ -95,7 +109,9 @@ dense_in = xs.to_dense(shape)[None]  # (1, C, X, Y, Z)
 rows = []
 for k, stride in ((3, 1), (2, 2)):
     conv = SparseConv3d(C_IN, C_OUT, kernel_size=k, stride=stride, bias=False)
-    w_dense = conv.weight.detach().reshape(k, k, k, C_IN, C_OUT).permute(4, 3, 0, 1, 2)  # offset order = (kx, ky, kz)
+    w_dense = (
+        conv.weight.detach().reshape(k, k, k, C_IN, C_OUT).permute(4, 3, 0, 1, 2)
+    )  # offset order = (kx, ky, kz)
     t0 = time.perf_counter()
     with torch.no_grad():
         ys = conv(xs)
@@ -104,11 +120,21 @@ for k, stride in ((3, 1), (2, 2)):
     yd = F.conv3d(dense_in, w_dense, stride=stride, padding=(k - 1) // 2)[0]
     t_dense = time.perf_counter() - t0
     at = yd[:, ys.coords[:, 0], ys.coords[:, 1], ys.coords[:, 2]].T
-    rows.append({"conv": f"k={k}, stride {stride}", "voxels in": len(coords), "voxels out": ys.num_voxels,
-                 "max |sparse - dense|": float((ys.feats - at).abs().max()), "ms sparse": 1000 * t_sparse,
-                 "ms dense": 1000 * t_dense, "dense cells": int(np.prod(yd.shape[1:]))})
+    rows.append(
+        {
+            "conv": f"k={k}, stride {stride}",
+            "voxels in": len(coords),
+            "voxels out": ys.num_voxels,
+            "max |sparse - dense|": float((ys.feats - at).abs().max()),
+            "ms sparse": 1000 * t_sparse,
+            "ms dense": 1000 * t_dense,
+            "dense cells": int(np.prod(yd.shape[1:])),
+        }
+    )
 nb.print_table(rows)
-print(f"occupancy of the crop: {100 * len(coords) / np.prod(shape):.2f}%: the sparse conv touches only those voxels")
+print(
+    f"occupancy of the crop: {100 * len(coords) / np.prod(shape):.2f}%: the sparse conv touches only those voxels"
+)
 
 # %% The encoder. A MinkUNet-style U-Net: a stem at 0.25 m, four 2x2x2 stride-2 stages down to
 # stride 16 (4 m voxels), a decoder back up to stride 4 with skip connections. It keeps three
@@ -121,12 +147,28 @@ with torch.no_grad():
     out = enc(points)
     dt = time.perf_counter() - t0
 levels = [("s16", out.s16), ("s8", out.s8), ("s4", out.s4)]
-nb.print_table([{"level": n, "stride": s.stride, "voxel m": s.stride * VOXEL, "voxels": s.num_voxels,
-                 "channels": s.num_channels} for n, s in levels])
-print(f"per-point features {tuple(out.point_feats.shape)}, {int(out.point_valid.sum())} valid points; "
-      f"{sum(p.numel() for p in enc.parameters())} parameters; forward {1000 * dt:.0f} ms (untrained weights)")
+nb.print_table(
+    [
+        {
+            "level": n,
+            "stride": s.stride,
+            "voxel m": s.stride * VOXEL,
+            "voxels": s.num_voxels,
+            "channels": s.num_channels,
+        }
+        for n, s in levels
+    ]
+)
+print(
+    f"per-point features {tuple(out.point_feats.shape)}, {int(out.point_valid.sum())} valid points; "
+    f"{sum(p.numel() for p in enc.parameters())} parameters; forward {1000 * dt:.0f} ms (untrained weights)"
+)
 for (name, s), color in zip(levels, ([230, 80, 60], [240, 180, 40], [90, 200, 90])):
-    rr.log(f"world/encoder/{name}", rr.Points3D(s.centres().numpy(), radii=s.stride * VOXEL / 4, colors=color), static=True)
+    rr.log(
+        f"world/encoder/{name}",
+        rr.Points3D(s.centres().numpy(), radii=s.stride * VOXEL / 4, colors=color),
+        static=True,
+    )
 
 # %% Exercise 1: kernel offsets. Complete `my_kernel_offsets(k)`: the (k^3, 3) integer offsets in
 # [-p, k-1-p]^3 with p = (k-1)//2, ordered like a dense weight's (kx, ky, kz) (x slowest, z fastest).

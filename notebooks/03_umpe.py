@@ -26,6 +26,7 @@ import torch
 import torch.nn.functional as F
 
 from data_synth import SceneConfig, generate_sequence
+from data_synth.classes import CAR
 from data_synth.view import log_sequence
 from sam4d_lite import notebook as nb
 from sam4d_lite.exercises import check
@@ -61,13 +62,17 @@ xs = torch.linspace(0, 1, 200)[:, None]
 enc = sine_encoding(xs, 32)
 j = torch.arange(16, dtype=torch.float32)
 with np.errstate(all="ignore"):
-    a_bug = xs[..., None] * (2 * math.pi / (10000.0 ** 2 * j / 32))
+    a_bug = xs[..., None] * (2 * math.pi / (10000.0**2 * j / 32))
     enc_bug = torch.stack((a_bug.sin(), a_bug.cos()), -1).flatten(-3)
 sim = enc @ enc.T
-print(f"encoding of 200 positions: {tuple(enc.shape)}; frequencies {2 * math.pi:.2f} ... "
-      f"{2 * math.pi / 10000 ** (30 / 32):.2e} rad per unit")
-print(f"the precedence bug: {int(torch.isnan(enc_bug).any(0).sum())} NaN channels, the other channels vary by at most "
-      f"{float(torch.nan_to_num(enc_bug).std(0).max()):.1e} across positions")
+print(
+    f"encoding of 200 positions: {tuple(enc.shape)}; frequencies {2 * math.pi:.2f} ... "
+    f"{2 * math.pi / 10000 ** (30 / 32):.2e} rad per unit"
+)
+print(
+    f"the precedence bug: {int(torch.isnan(enc_bug).any(0).sum())} NaN channels, the other channels vary by at most "
+    f"{float(torch.nan_to_num(enc_bug).std(0).max()):.1e} across positions"
+)
 fig, ax = plt.subplots(1, 3, figsize=(13, 3.2))
 ax[0].imshow(enc.T, aspect="auto", cmap="RdBu")
 ax[0].set(title="SinPE of x in [0, 1] (32 channels)", xlabel="position", ylabel="channel")
@@ -84,12 +89,16 @@ nb.figure(fig, "sinpe")
 nb.section("lifting with depths")
 h = w = S // 16
 uv_norm, xyz_bins = umpe.lift_grid(h, w, K_model, cam.camera_to_lidar, S)
-print(f"{h}x{w} image tokens x {umpe.num_bins} depth bins {umpe.depth_values.numpy().round(1).tolist()} m "
-      f"-> {tuple(xyz_bins.shape)} lifted points")
+print(
+    f"{h}x{w} image tokens x {umpe.num_bins} depth bins {umpe.depth_values.numpy().round(1).tolist()} m "
+    f"-> {tuple(xyz_bins.shape)} lifted points"
+)
 bin_colors = (plt.cm.viridis(np.linspace(0, 1, umpe.num_bins))[:, :3] * 255).astype(np.uint8)
 rr.set_time("frame", sequence=0)
-rr.log("world/ego/token_frustums", rr.Points3D(xyz_bins.reshape(-1, 3).numpy(), radii=0.25,
-                                               colors=np.tile(bin_colors, (h * w, 1))))
+rr.log(
+    "world/ego/token_frustums",
+    rr.Points3D(xyz_bins.reshape(-1, 3).numpy(), radii=0.25, colors=np.tile(bin_colors, (h * w, 1))),
+)
 
 # %% The shared 3D space. Take every LiDAR point the FRONT camera sees (projected, with the camera's
 # depth equal to the point's: the same surface). Encode the point as a LiDAR token, MLP(x), and its
@@ -114,7 +123,9 @@ with torch.no_grad():
     feats = model.encode_frame(FrameInput.from_sequence(seq, 0, "FRONT"))
     weights = {
         "predicted depth": feats.depth_weights_at(uv_model),
-        "nearest bin (one-hot)": F.one_hot(umpe.depth_bin_targets(torch.tensor(depth)), umpe.num_bins).float(),
+        "nearest bin (one-hot)": F.one_hot(
+            umpe.depth_bin_targets(torch.tensor(depth)), umpe.num_bins
+        ).float(),
         "uniform": torch.full((len(xyz), umpe.num_bins), 1 / umpe.num_bins),
     }
     e_pts = umpe.mlp_3d(xyz)
@@ -122,14 +133,26 @@ with torch.no_grad():
     e_img = {"true depth (exact)": umpe.mlp_3d(x_true)}
     e_img.update({k: (w_[..., None] * mlp_bins).sum(-2) for k, w_ in weights.items()})
     torch.manual_seed(1)
-    own_mlp = MLP3D(d_model=umpe.d_model, point_range=model.config.point_range,
-                    hidden=umpe.mlp_3d.net[0].out_features, num_octaves=umpe.mlp_3d.num_octaves)
+    own_mlp = MLP3D(
+        d_model=umpe.d_model,
+        point_range=model.config.point_range,
+        hidden=umpe.mlp_3d.net[0].out_features,
+        num_octaves=umpe.mlp_3d.num_octaves,
+    )
     e_img["true depth, image has its own MLP"] = own_mlp(x_true)
 perm = torch.randperm(len(xyz), generator=torch.Generator().manual_seed(0))
-rows = [{"image token encoded with": k, "matched pairs": float(centred_cos(e, e_pts).mean()),
-         "random pairs": float(centred_cos(e[perm], e_pts).mean())} for k, e in e_img.items()]
-print(f"{len(xyz)} LiDAR points seen by the camera (median depth {np.median(depth):.1f} m); "
-      "centred cosine similarity of the 3D (MLP) term:")
+rows = [
+    {
+        "image token encoded with": k,
+        "matched pairs": float(centred_cos(e, e_pts).mean()),
+        "random pairs": float(centred_cos(e[perm], e_pts).mean()),
+    }
+    for k, e in e_img.items()
+]
+print(
+    f"{len(xyz)} LiDAR points seen by the camera (median depth {np.median(depth):.1f} m); "
+    "centred cosine similarity of the 3D (MLP) term:"
+)
 nb.print_table(rows)
 if not trained:
     print("(untrained depth head: 'predicted depth' is uniform until the model is trained)")
@@ -141,20 +164,24 @@ if not trained:
 # the cross-modal attention of Eq. 7 starts from.
 g = 32
 rows_, cols_ = np.meshgrid(np.arange(g), np.arange(g), indexing="ij")
-tok_uv = np.stack([(cols_ + 0.5) * cam.width / g - 0.5, (rows_ + 0.5) * cam.height / g - 0.5], -1).reshape(-1, 2)
+tok_uv = np.stack([(cols_ + 0.5) * cam.width / g - 0.5, (rows_ + 0.5) * cam.height / g - 0.5], -1).reshape(
+    -1, 2
+)
 tok_d = fr.depths["FRONT"][np.round(tok_uv[:, 1]).astype(int), np.round(tok_uv[:, 0]).astype(int)]
 tok_d = np.where(tok_d > 0, tok_d, 80.0)  # sky: far away
 tok_x = torch.from_numpy(lift(tok_uv, tok_d, cam.K, cam.camera_to_lidar)).float()
-from data_synth.classes import CAR
-
 on_car = fr.point_semantic[seen] == CAR
 central = np.abs(uv_cam[:, 0] - cam.width / 2) < cam.width / 4
 score = np.abs(depth - 15.0) + 100 * ~(on_car & central)
 k = int(np.argmin(score))  # a point on a car near the image centre, about 15 m away
 true_tok = int(np.argmin(np.linalg.norm(tok_uv - uv_cam[k], axis=1)))
 with torch.no_grad():
-    maps = {"shared MLP": centred_cos(umpe.mlp_3d(tok_x), umpe.mlp_3d(xyz[k:k + 1]).expand(len(tok_x), -1)),
-            "image has its own MLP": centred_cos(own_mlp(tok_x), umpe.mlp_3d(xyz[k:k + 1]).expand(len(tok_x), -1))}
+    maps = {
+        "shared MLP": centred_cos(umpe.mlp_3d(tok_x), umpe.mlp_3d(xyz[k : k + 1]).expand(len(tok_x), -1)),
+        "image has its own MLP": centred_cos(
+            own_mlp(tok_x), umpe.mlp_3d(xyz[k : k + 1]).expand(len(tok_x), -1)
+        ),
+    }
 fig, ax = plt.subplots(1, 3, figsize=(12, 4))
 ax[0].imshow(fr.images["FRONT"])
 ax[0].plot(*uv_cam[k], "x", color="red", ms=12, mew=3)
@@ -169,8 +196,10 @@ nb.figure(fig, "point_to_image")
 for name, m in maps.items():
     peak = tok_uv[int(m.argmax())]
     beaten = float((m > m[true_tok]).float().mean())
-    print(f"{name}: the token under the point beats {100 * (1 - beaten):.1f}% of the {g * g} tokens; "
-          f"the most similar one is {np.hypot(*(peak - uv_cam[k])):.0f} px from it")
+    print(
+        f"{name}: the token under the point beats {100 * (1 - beaten):.1f}% of the {g * g} tokens; "
+        f"the most similar one is {np.hypot(*(peak - uv_cam[k])):.0f} px from it"
+    )
 
 # %% Exercise 1: SinPE. Complete `my_sine_encoding(x, num_feats, temperature)`: for each of the k
 # coordinates of x (..., k), num_feats channels sin(f_j x), cos(f_j x) interleaved, with

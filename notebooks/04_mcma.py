@@ -29,6 +29,7 @@ from sam4d_lite.exercises import check
 from sam4d_lite.geometry import relative_pose
 from sam4d_lite.mcma import align_memory
 from sam4d_lite.metrics import iou
+from sam4d_lite.viz import log_masks
 
 args = nb.start("04_mcma", __doc__)
 torch.set_grad_enabled(False)  # we only look: the predictor's cached features are inference tensors
@@ -38,10 +39,18 @@ model = predictor.model
 seq = generate_sequence(SceneConfig(seed=3000, num_frames=NUM_FRAMES))
 log_sequence(seq, instances=False)
 fr0 = seq.frames[0]
-parked = [i.id for i in seq.instances if seq.class_name(i.class_id) == "car" and not i.dynamic
-          and (fr0.instance_maps["FRONT"] == i.id).sum() >= 150 and (fr0.point_instance == i.id).sum() >= 30]
+parked = [
+    i.id
+    for i in seq.instances
+    if seq.class_name(i.class_id) == "car"
+    and not i.dynamic
+    and (fr0.instance_maps["FRONT"] == i.id).sum() >= 150
+    and (fr0.point_instance == i.id).sum() >= 30
+]
 # A parked car: its motion in the LiDAR frame is the ego's motion only, which Eq. 8 undoes.
-car = max(parked, key=lambda i: (fr0.instance_maps["FRONT"] == i).sum()) if parked else choose_car(seq, "FRONT")
+car = (
+    max(parked, key=lambda i: (fr0.instance_maps["FRONT"] == i).sum()) if parked else choose_car(seq, "FRONT")
+)
 u, v = pick_click(fr0.instance_maps["FRONT"], car)
 
 
@@ -52,10 +61,12 @@ def track(use_ego_motion: bool):
     predictor.add_new_points_or_box(state, 0, car, points=[[u, v]], labels=[1])
     ious = {}
     for t, ids, logits in predictor.propagate_in_video(state):
-        ious[t] = (iou(logits["img"][0].numpy() > 0, seq.frames[t].instance_maps["FRONT"] == car),
-                   iou(logits["pts"][0].numpy() > 0, seq.frames[t].point_instance == car))
+        ious[t] = (
+            iou(logits["img"][0].numpy() > 0, seq.frames[t].instance_maps["FRONT"] == car),
+            iou(logits["pts"][0].numpy() > 0, seq.frames[t].point_instance == car),
+        )
         if use_ego_motion:
-            nb.log_prediction(seq, t, "FRONT", ids, (logits["img"] > 0).numpy(), (logits["pts"] > 0).numpy())
+            log_masks(rr, seq, t, "FRONT", ids, (logits["img"] > 0).numpy(), (logits["pts"] > 0).numpy())
     model.config.use_ego_motion = True
     return state, ious
 
@@ -71,18 +82,32 @@ T_LAST = NUM_FRAMES - 1
 # every current token attends to.
 nb.section("the memory bank")
 obj = state.objects[car]
-print(f"M = {obj.bank.max_prompted} prompted, N = {obj.bank.max_unprompted} unprompted; the bank holds frames "
-      f"{sorted(obj.bank.entries)}")
+print(
+    f"M = {obj.bank.max_prompted} prompted, N = {obj.bank.max_unprompted} unprompted; the bank holds frames "
+    f"{sorted(obj.bank.entries)}"
+)
 selected = obj.bank.select(T_LAST)
-nb.print_table([{"frame": e.frame_idx, "prompted": e.is_prompted, "image tokens": e.feats["img"].shape[0],
-                 "LiDAR tokens": e.feats["pts"].shape[0], "mem_dim": e.feats["img"].shape[1],
-                 "pointer width": e.obj_ptr["img"].shape[0]} for e in selected])
+nb.print_table(
+    [
+        {
+            "frame": e.frame_idx,
+            "prompted": e.is_prompted,
+            "image tokens": e.feats["img"].shape[0],
+            "LiDAR tokens": e.feats["pts"].shape[0],
+            "mem_dim": e.feats["img"].shape[1],
+            "pointer width": e.obj_ptr["img"].shape[0],
+        }
+        for e in selected
+    ]
+)
 frame_t = predictor.frame_features(state, T_LAST)
 mem = model.memory_tokens(frame_t, [selected])
 for m, mm in mem.items():
-    print(f"memory of {m}: {mm.num_tokens} tokens (spatial tokens of {len(selected)} frames + "
-          f"{model.config.d_model // model.config.mem_dim} pointer tokens per frame); "
-          f"{frame_t.tokens[m].shape[1]} current tokens attend to them")
+    print(
+        f"memory of {m}: {mm.num_tokens} tokens (spatial tokens of {len(selected)} frames + "
+        f"{model.config.d_model // model.config.mem_dim} pointer tokens per frame); "
+        f"{frame_t.tokens[m].shape[1]} current tokens attend to them"
+    )
 
 # %% Ego-motion alignment (Eq. 8). Everything static in the world - poles, trees, parked cars - moves
 # in the LiDAR frame by exactly the inverse of the ego's motion. So take each static object's
@@ -95,8 +120,11 @@ nb.section("ego-motion alignment")
 e0 = obj.bank.entries[0]
 T = relative_pose(frame_t.lidar_to_world, e0.lidar_to_world).numpy()
 fr_t = seq.frames[T_LAST]
-static_ids = [i.id for i in seq.instances if not i.dynamic and seq.class_name(i.class_id) in
-              ("car", "pole", "vegetation", "traffic_cone")]
+static_ids = [
+    i.id
+    for i in seq.instances
+    if not i.dynamic and seq.class_name(i.class_id) in ("car", "pole", "vegetation", "traffic_cone")
+]
 pairs = [(fr0.points[fr0.point_instance == i], fr_t.points[fr_t.point_instance == i]) for i in static_ids]
 pairs = [(a, b) for a, b in pairs if len(a) >= 20 and len(b) >= 20]
 c0 = torch.from_numpy(np.stack([a.mean(0) for a, _ in pairs]))
@@ -105,20 +133,32 @@ rows = []
 for ego in (False, True):
     moved = align_memory(c0, T, use_ego_motion=ego).numpy()
     err = np.linalg.norm(moved - ct, axis=1)
-    rows.append({"frame-0 positions": "T_{t<-0} x (Eq. 8)" if ego else "x as stored (no ego-motion)",
-                 "static objects": len(pairs), "median centroid error (m)": float(np.median(err)),
-                 "largest (m)": float(err.max())})
+    rows.append(
+        {
+            "frame-0 positions": "T_{t<-0} x (Eq. 8)" if ego else "x as stored (no ego-motion)",
+            "static objects": len(pairs),
+            "median centroid error (m)": float(np.median(err)),
+            "largest (m)": float(err.max()),
+        }
+    )
     rr.set_time("frame", sequence=T_LAST)
-    rr.log(f"world/ego/memory_frame0_{'aligned' if ego else 'raw'}",
-           rr.Points3D(align_memory(e0.geometry["pts"].xyz, T, ego).numpy(), radii=0.4,
-                       colors=[80, 220, 120] if ego else [230, 70, 70]))
+    rr.log(
+        f"world/ego/memory_frame0_{'aligned' if ego else 'raw'}",
+        rr.Points3D(
+            align_memory(e0.geometry["pts"].xyz, T, ego).numpy(),
+            radii=0.4,
+            colors=[80, 220, 120] if ego else [230, 70, 70],
+        ),
+    )
 cur_xyz = frame_t.geometry["pts"].xyz
 tree = cKDTree(cur_xyz.numpy())
 rr.log("world/ego/current_tokens", rr.Points3D(cur_xyz.numpy(), radii=0.25, colors=[240, 240, 240]))
 nb.print_table(rows)
 car_t = fr_t.points[fr_t.point_instance == car]
-print(f"the ego moved {np.linalg.norm(T[:3, 3]):.1f} m and turned {np.degrees(np.arctan2(T[1, 0], T[0, 0])):.2f} deg "
-      f"between frame 0 and frame {T_LAST}")
+print(
+    f"the ego moved {np.linalg.norm(T[:3, 3]):.1f} m and turned {np.degrees(np.arctan2(T[1, 0], T[0, 0])):.2f} deg "
+    f"between frame 0 and frame {T_LAST}"
+)
 
 # %% Attention maps. Memory attention is scaled dot-product attention (Eq. 9): queries from the
 # current tokens, keys = W_k M + Phi(T x) + a temporal encoding, values = W_v M. We hook the first
@@ -136,11 +176,14 @@ def capture(m):
         qh, kh = q.unflatten(-1, (H, -1)).transpose(1, 2), k.unflatten(-1, (H, -1)).transpose(1, 2)
         w = torch.softmax(qh @ kh.transpose(-1, -2) / qh.shape[-1] ** 0.5, dim=-1)  # (B, H, L, S)
         captured[m] = w.mean(1)[0]  # average over heads, object 0: (L, S)
+
     return hook
 
 
-handles = [model.mcma.layers[0][m].mem_attn.register_forward_pre_hook(capture(m), with_kwargs=True)
-           for m in model.modalities]
+handles = [
+    model.mcma.layers[0][m].mem_attn.register_forward_pre_hook(capture(m), with_kwargs=True)
+    for m in model.modalities
+]
 model.track_step(frame_t, [None], [selected])
 for hd in handles:
     hd.remove()
@@ -152,7 +195,7 @@ for m, w in captured.items():
     row = {"modality": m}
     for e, a, b in zip(selected, bounds[:-1], bounds[1:]):
         row[f"frame {e.frame_idx}{'*' if e.is_prompted else ''}"] = float(w[:, a:b].sum(1).mean())
-    row["pointers"] = float(w[:, bounds[-1]:bounds[-1] + n_ptr].sum(1).mean())
+    row["pointers"] = float(w[:, bounds[-1] : bounds[-1] + n_ptr].sum(1).mean())
     rows.append(row)
 print("mean attention mass per memory frame (* = prompted), first MCMA layer:")
 nb.print_table(rows, fmt=".2f")
@@ -160,13 +203,17 @@ w_pts = captured["pts"]
 car_tok = int(tree.query(car_t.mean(0))[1])
 recent = selected[-1] if not selected[-1].is_prompted else selected[0]
 a = sum(e.feats["pts"].shape[0] for e in selected[: selected.index(recent)])
-att = w_pts[car_tok, a:a + recent.feats["pts"].shape[0]]
-pos = align_memory(recent.geometry["pts"].xyz, relative_pose(frame_t.lidar_to_world, recent.lidar_to_world), True)
+att = w_pts[car_tok, a : a + recent.feats["pts"].shape[0]]
+pos = align_memory(
+    recent.geometry["pts"].xyz, relative_pose(frame_t.lidar_to_world, recent.lidar_to_world), True
+)
 heat = (255 * (att / att.max()).numpy()[:, None] * np.array([1.0, 0.6, 0.1])).astype(np.uint8)
 rr.log("world/ego/attention_of_car_token", rr.Points3D(pos.numpy(), radii=0.6, colors=heat))
 top = pos[att.argmax()].numpy()
-print(f"the current LiDAR token at the car looks hardest at a memory token of frame {recent.frame_idx} that sits "
-      f"{np.linalg.norm(top - car_t.mean(0)):.1f} m from the car (after alignment)")
+print(
+    f"the current LiDAR token at the car looks hardest at a memory token of frame {recent.frame_idx} that sits "
+    f"{np.linalg.norm(top - car_t.mean(0)):.1f} m from the car (after alignment)"
+)
 
 # %% With and without ego-motion, end to end. The same weights, tracking the same click, with Eq. 8's
 # transform switched off (the "w/o ego-motion" row of Table 6; evaluate.py's --variant no-ego does
@@ -174,9 +221,19 @@ print(f"the current LiDAR token at the car looks hardest at a memory token of fr
 # differences here; over longer gaps (prompted frames far in the past) they grow.
 nb.section("tracking with and without ego-motion")
 _, ious_no = track(False)
-nb.print_table([{"frame": t, "LiDAR IoU % (ego)": 100 * ious_ego[t][1], "LiDAR IoU % (no ego)": 100 * ious_no[t][1],
-                 "image IoU % (ego)": 100 * ious_ego[t][0], "image IoU % (no ego)": 100 * ious_no[t][0]}
-                for t in sorted(ious_ego)], fmt=".1f")
+nb.print_table(
+    [
+        {
+            "frame": t,
+            "LiDAR IoU % (ego)": 100 * ious_ego[t][1],
+            "LiDAR IoU % (no ego)": 100 * ious_no[t][1],
+            "image IoU % (ego)": 100 * ious_ego[t][0],
+            "image IoU % (no ego)": 100 * ious_no[t][0],
+        }
+        for t in sorted(ious_ego)
+    ],
+    fmt=".1f",
+)
 if not trained:
     print("(untrained model: the IoUs are meaningless; the geometry above is not)")
 

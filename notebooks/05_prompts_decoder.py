@@ -28,7 +28,7 @@ from sam4d_lite.exercises import check
 from sam4d_lite.metrics import iou
 from sam4d_lite.model import camera_to_model_pixels
 from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
-from sam4d_lite.viz import bev_image, overlay_masks, save_strip
+from sam4d_lite.viz import bev_image, log_masks, overlay_masks, save_strip
 
 args = nb.start("05_prompts_decoder", __doc__)
 torch.set_grad_enabled(False)
@@ -56,8 +56,10 @@ prompts = {
     "image box": [dict(box=box_of(seq, 0, "img", gts["img"]), modality="img")],
     "LiDAR click": [dict(points=pts_click, labels=pts_lab, modality="pts")],
     "LiDAR BEV box": [dict(box=box_of(seq, 0, "pts", gts["pts"]), modality="pts")],
-    "a click in each": [dict(points=img_click, labels=img_lab, modality="img"),
-                        dict(points=pts_click, labels=pts_lab, modality="pts")],
+    "a click in each": [
+        dict(points=img_click, labels=img_lab, modality="img"),
+        dict(points=pts_click, labels=pts_lab, modality="pts"),
+    ],
 }
 rows, tiles, labels, results = [], [], [], {}
 for name, calls in prompts.items():
@@ -66,15 +68,32 @@ for name, calls in prompts.items():
         _, ids, out = predictor.add_new_points_or_box(state, 0, car, **c)
     m_img, m_pts = out["img"][0].numpy() > 0, out["pts"][0].numpy() > 0
     results[name] = (m_img, m_pts)
-    rows.append({"prompt": name, "image IoU %": 100 * iou(m_img, gts["img"]), "LiDAR IoU %": 100 * iou(m_pts, gts["pts"])})
-    tiles += [overlay_masks(fr.images["FRONT"], m_img[None], gt=gts["img"][None]),
-              bev_image(fr.points, m_pts[None], gt=gts["pts"][None], size=fr.images["FRONT"].shape[0], extent=30)]
+    rows.append(
+        {
+            "prompt": name,
+            "image IoU %": 100 * iou(m_img, gts["img"]),
+            "LiDAR IoU %": 100 * iou(m_pts, gts["pts"]),
+        }
+    )
+    tiles += [
+        overlay_masks(fr.images["FRONT"], m_img[None], gt=gts["img"][None]),
+        bev_image(fr.points, m_pts[None], gt=gts["pts"][None], size=fr.images["FRONT"].shape[0], extent=30),
+    ]
     labels += [f"{name}: image", f"{name}: LiDAR"]
     seg = m_img.astype(np.uint16)
     rr.log(f"prompts/{name.replace(' ', '_')}/image", rr.Image(fr.images["FRONT"]), static=True)
-    rr.log(f"prompts/{name.replace(' ', '_')}/image/mask", rr.SegmentationImage(seg, opacity=0.5), static=True)
-    rr.log(f"prompts/{name.replace(' ', '_')}/points", rr.Points3D(fr.points, radii=0.04,
-           colors=np.where(m_pts[:, None], [[255, 80, 40]], [[120, 120, 120]]).astype(np.uint8)), static=True)
+    rr.log(
+        f"prompts/{name.replace(' ', '_')}/image/mask", rr.SegmentationImage(seg, opacity=0.5), static=True
+    )
+    rr.log(
+        f"prompts/{name.replace(' ', '_')}/points",
+        rr.Points3D(
+            fr.points,
+            radii=0.04,
+            colors=np.where(m_pts[:, None], [[255, 80, 40]], [[120, 120, 120]]).astype(np.uint8),
+        ),
+        static=True,
+    )
 nb.print_table(rows, fmt=".1f")
 rr.log("world/ego/lidar_click", rr.Points3D(pts_click, radii=0.5, colors=[255, 255, 0]), static=True)
 rr.log("world/ego/FRONT/image/click", rr.Points2D(img_click, radii=4, colors=[255, 255, 0]), static=True)
@@ -95,24 +114,39 @@ S = model.config.image_size
 uv_model = camera_to_model_pixels(torch.tensor(img_click, dtype=torch.float32), S / cam.width, S / cam.height)
 prompt = ObjectPrompt({"img": ModalityPrompt(points=uv_model, labels=torch.tensor([1]))})
 sparse, dense = model.prompt_encoder([prompt], frame)
-print(f"click at camera pixel {img_click[0].tolist()} -> model pixel {uv_model[0].numpy().round(2).tolist()} "
-      f"(the {cam.width}x{cam.height} image is resized to {S}x{S})")
-print(f"sparse prompt tokens {tuple(sparse.shape)} (click + LiDAR placeholder); dense: "
-      + ", ".join(f"{m} {tuple(d.shape)}" for m, d in dense.items()))
+print(
+    f"click at camera pixel {img_click[0].tolist()} -> model pixel {uv_model[0].numpy().round(2).tolist()} "
+    f"(the {cam.width}x{cam.height} image is resized to {S}x{S})"
+)
+print(
+    f"sparse prompt tokens {tuple(sparse.shape)} (click + LiDAR placeholder); dense: "
+    + ", ".join(f"{m} {tuple(d.shape)}" for m, d in dense.items())
+)
 out = model.track_step(frame, [prompt], [[]], multimask=True)
 cand_img = model.upsample_image_logits(out.all_masks["img"][0], frame) > 0  # (K, H, W)
 cand_pts = out.all_masks["pts"][0] > 0  # (K, N)
 rows, tiles, labels = [], [], []
 for k in range(cand_img.shape[0]):
-    rows.append({"candidate": k, "chosen": bool(out.best["img"][0] == k),
-                 "image: predicted IoU": float(out.iou["img"][0, k]), "image: actual IoU": iou(cand_img[k], gts["img"]),
-                 "LiDAR: predicted IoU": float(out.iou["pts"][0, k]), "LiDAR: actual IoU": iou(cand_pts[k], gts["pts"])})
-    tiles += [overlay_masks(fr.images["FRONT"], cand_img[k][None].numpy(), gt=gts["img"][None]),
-              bev_image(fr.points, cand_pts[k][None].numpy(), gt=gts["pts"][None], size=cam.height, extent=30)]
+    rows.append(
+        {
+            "candidate": k,
+            "chosen": bool(out.best["img"][0] == k),
+            "image: predicted IoU": float(out.iou["img"][0, k]),
+            "image: actual IoU": iou(cand_img[k], gts["img"]),
+            "LiDAR: predicted IoU": float(out.iou["pts"][0, k]),
+            "LiDAR: actual IoU": iou(cand_pts[k], gts["pts"]),
+        }
+    )
+    tiles += [
+        overlay_masks(fr.images["FRONT"], cand_img[k][None].numpy(), gt=gts["img"][None]),
+        bev_image(fr.points, cand_pts[k][None].numpy(), gt=gts["pts"][None], size=cam.height, extent=30),
+    ]
     labels += [f"candidate {k}: image", f"candidate {k}: LiDAR"]
 nb.print_table(rows, fmt=".2f")
-print("object score logits (is the object visible in this modality?): "
-      + ", ".join(f"{m} {float(s[0]):.2f}" for m, s in out.object_score.items()))
+print(
+    "object score logits (is the object visible in this modality?): "
+    + ", ".join(f"{m} {float(s[0]):.2f}" for m, s in out.object_score.items())
+)
 strip = nb.out_path("candidates.png")
 save_strip(strip, tiles, ncols=2, labels=labels)
 nb.image(strip, "figures/candidates")
@@ -127,13 +161,21 @@ before = {m: iou(out[m][0].numpy() > 0, gts[m]) for m in ("img", "pts")}
 worst = min(before, key=before.get)
 click = corrective_click(seq, 0, worst, gts[worst], out[worst][0].numpy() > 0)
 if click is not None:
-    _, ids, out = predictor.add_new_points_or_box(state, 0, car, points=click[0], labels=click[1], modality=worst,
-                                                  clear_old_points=False)
+    _, ids, out = predictor.add_new_points_or_box(
+        state, 0, car, points=click[0], labels=click[1], modality=worst, clear_old_points=False
+    )
 after = {m: iou(out[m][0].numpy() > 0, gts[m]) for m in ("img", "pts")}
-print(f"correction in {worst} ({'positive' if click is None or click[1][0] == 1 else 'negative'} click at "
-      f"{None if click is None else np.round(click[0][0], 2).tolist()})")
-nb.print_table([{"": "image IoU %", "1 click": 100 * before["img"], "+ correction": 100 * after["img"]},
-                {"": "LiDAR IoU %", "1 click": 100 * before["pts"], "+ correction": 100 * after["pts"]}], fmt=".1f")
+print(
+    f"correction in {worst} ({'positive' if click is None or click[1][0] == 1 else 'negative'} click at "
+    f"{None if click is None else np.round(click[0][0], 2).tolist()})"
+)
+nb.print_table(
+    [
+        {"": "image IoU %", "1 click": 100 * before["img"], "+ correction": 100 * after["img"]},
+        {"": "LiDAR IoU %", "1 click": 100 * before["pts"], "+ correction": 100 * after["pts"]},
+    ],
+    fmt=".1f",
+)
 
 # %% Full mode: a LiDAR click, propagated. Prompted only in 3D, the object is tracked in both streams.
 if not args.quick:
@@ -143,9 +185,14 @@ if not args.quick:
     rows = []
     for t, ids, logits in predictor.propagate_in_video(state):
         g = truth(seq, t, "FRONT", car)
-        rows.append({"frame": t, "image IoU %": 100 * iou(logits["img"][0].numpy() > 0, g["img"]),
-                     "LiDAR IoU %": 100 * iou(logits["pts"][0].numpy() > 0, g["pts"])})
-        nb.log_prediction(seq, t, "FRONT", ids, (logits["img"] > 0).numpy(), (logits["pts"] > 0).numpy())
+        rows.append(
+            {
+                "frame": t,
+                "image IoU %": 100 * iou(logits["img"][0].numpy() > 0, g["img"]),
+                "LiDAR IoU %": 100 * iou(logits["pts"][0].numpy() > 0, g["pts"]),
+            }
+        )
+        log_masks(rr, seq, t, "FRONT", ids, (logits["img"] > 0).numpy(), (logits["pts"] > 0).numpy())
     log_sequence(seq, instances=False)
     nb.print_table(rows, fmt=".1f")
 if not trained:

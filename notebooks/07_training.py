@@ -33,8 +33,13 @@ from sam4d_lite.predictor import DEFAULT_CHECKPOINT
 
 args = nb.start("07_training", __doc__)
 STEPS = 3 if args.quick else 60
-seq = generate_sequence(SceneConfig(seed=split_seeds("train")[0], num_frames=4 if args.quick else 12,
-                                    lidar_columns=512 if args.quick else 1024))
+seq = generate_sequence(
+    SceneConfig(
+        seed=split_seeds("train")[0],
+        num_frames=4 if args.quick else 12,
+        lidar_columns=512 if args.quick else 1024,
+    )
+)
 seq_dir = args.out / "07_training_data" / "seq"
 save_sequence(seq, seq_dir)
 print(f"training sequence: {seq.num_frames} frames, saved to {seq_dir}")
@@ -53,12 +58,24 @@ clips = [ds.sample(rng) for _ in range(4)]  # keep the clip with the largest tar
 clip = max(clips, key=lambda c: int(c.frames[0].img_gt.sum((1, 2)).max()))
 f0 = clip.frames[0]
 A = clip.augmentation
-print(f"clip: frames {clip.start}..{clip.start + len(clip.frames) - 1}, objects {clip.obj_ids} "
-      f"({', '.join(clip.categories)}); augmentation: rotation {np.degrees(np.arctan2(A.A[1, 0], A.A[0, 0])):.1f} deg, "
-      f"mirrored {A.mirrored}")
-nb.print_table([{"object": oid, "category": c, "pixels (S x S)": int(f0.img_gt[o].sum()),
-                 "LiDAR points": int(f0.pts_gt[o].sum()), "present img": bool(f0.img_present[o]),
-                 "present pts": bool(f0.pts_present[o])} for o, (oid, c) in enumerate(zip(clip.obj_ids, clip.categories))])
+print(
+    f"clip: frames {clip.start}..{clip.start + len(clip.frames) - 1}, objects {clip.obj_ids} "
+    f"({', '.join(clip.categories)}); augmentation: rotation {np.degrees(np.arctan2(A.A[1, 0], A.A[0, 0])):.1f} deg, "
+    f"mirrored {A.mirrored}"
+)
+nb.print_table(
+    [
+        {
+            "object": oid,
+            "category": c,
+            "pixels (S x S)": int(f0.img_gt[o].sum()),
+            "LiDAR points": int(f0.pts_gt[o].sum()),
+            "present img": bool(f0.img_present[o]),
+            "present pts": bool(f0.pts_present[o]),
+        }
+        for o, (oid, c) in enumerate(zip(clip.obj_ids, clip.categories))
+    ]
+)
 
 # %% Prompt simulation. For the first frame, `first_prompt` draws each object's prompt kind and
 # modality. For an image click, `sample_click` draws a pixel inside the mask; for a box, `image_box`
@@ -67,17 +84,28 @@ nb.print_table([{"object": oid, "category": c, "pixels (S x S)": int(f0.img_gt[o
 # positive, each region drawn in proportion to its area. We fake a "prediction" (the mask shifted
 # by a few pixels) to show where corrections land.
 nb.section("prompt simulation")
-image = np.asarray(torch.nn.functional.interpolate(
-    torch.from_numpy(f0.input.image).permute(2, 0, 1)[None].float(), size=(S_VIEW, S_VIEW), mode="bilinear")[0].permute(1, 2, 0)
+image = np.asarray(
+    torch.nn.functional.interpolate(
+        torch.from_numpy(f0.input.image).permute(2, 0, 1)[None].float(),
+        size=(S_VIEW, S_VIEW),
+        mode="bilinear",
+    )[0].permute(1, 2, 0)
 ).astype(np.uint8)
 sim = T.SimConfig()
 kinds = []
 for o in range(len(clip.obj_ids)):
     p = T.first_prompt(f0, o, rng, sim, ("img", "pts"), S_VIEW)
-    (m, mp), = p.by_modality.items()
-    kinds.append({"object": clip.obj_ids[o], "modality": m,
-                  "prompt": "mask" if mp.mask is not None else "box" if mp.box is not None else "click",
-                  "coords": None if mp.mask is not None else np.round((mp.box if mp.box is not None else mp.points).numpy(), 1).tolist()})
+    ((m, mp),) = p.by_modality.items()
+    kinds.append(
+        {
+            "object": clip.obj_ids[o],
+            "modality": m,
+            "prompt": "mask" if mp.mask is not None else "box" if mp.box is not None else "click",
+            "coords": None
+            if mp.mask is not None
+            else np.round((mp.box if mp.box is not None else mp.points).numpy(), 1).tolist(),
+        }
+    )
 nb.print_table(kinds)
 o = int(np.argmax([int(g.sum()) for g in f0.img_gt]))  # the largest object in the image
 gt = f0.img_gt[o]
@@ -85,7 +113,12 @@ pos = [T.sample_click(gt, None, rng)[0] for _ in range(30)]
 boxes = [T.image_box(gt, rng, sim.box_noise).numpy() for _ in range(8)]
 fake_pred = torch.roll(gt, shifts=(2, 3), dims=(0, 1))
 corr = [T.sample_click(gt, fake_pred, rng) for _ in range(60)]
-yx = lambda idx: divmod(idx, S_VIEW)  # noqa: E731 - a flat pixel index -> (row, col)
+
+
+def yx(idx):
+    return divmod(idx, S_VIEW)  # a flat pixel index -> (row, col)
+
+
 fig, ax = plt.subplots(1, 3, figsize=(12, 4))
 for a in ax:
     a.imshow(image)
@@ -104,13 +137,21 @@ for a in ax:
     a.axis("off")
 nb.figure(fig, "prompt_simulation")
 n_pos = sum(1 for c in corr if c is not None and c[1] == 1)
-print(f"{n_pos} positive and {len(corr) - n_pos} negative corrective clicks out of {len(corr)}; "
-      f"missed area {int((gt & ~fake_pred).sum())} px, false positive area {int((fake_pred & ~gt).sum())} px")
+print(
+    f"{n_pos} positive and {len(corr) - n_pos} negative corrective clicks out of {len(corr)}; "
+    f"missed area {int((gt & ~fake_pred).sum())} px, false positive area {int((fake_pred & ~gt).sum())} px"
+)
 rr.log("prompt_simulation/image", rr.Image(image), static=True)
-rr.log("prompt_simulation/image/first_clicks", rr.Points2D([yx(i)[::-1] for i in pos], radii=0.8, colors=[255, 255, 0]),
-       static=True)
-rr.log("prompt_simulation/image/boxes", rr.Boxes2D(mins=[b[0] for b in boxes], sizes=[b[1] - b[0] for b in boxes]),
-       static=True)
+rr.log(
+    "prompt_simulation/image/first_clicks",
+    rr.Points2D([yx(i)[::-1] for i in pos], radii=0.8, colors=[255, 255, 0]),
+    static=True,
+)
+rr.log(
+    "prompt_simulation/image/boxes",
+    rr.Boxes2D(mins=[b[0] for b in boxes], sizes=[b[1] - b[0] for b in boxes]),
+    static=True,
+)
 
 # %% A short run. `train` runs the recipe: AdamW with a one-cycle schedule, gradient clipping, one
 # clip per step, checkpoints (atomic, resumable exactly). Here a *tiny* model (width 32, 64x64
@@ -119,16 +160,35 @@ rr.log("prompt_simulation/image/boxes", rr.Boxes2D(mins=[b[0] for b in boxes], s
 nb.section(f"a short run ({STEPS} steps)")
 S_RUN = 64  # the tiny model's image size
 run_dir = args.out / "07_training_run"
-tc = T.TrainConfig(steps=STEPS, lr=3e-3, clip_len=3, max_objects=2, image_size=S_RUN, ckpt_every=STEPS,
-                   min_pixels=100, min_points=20)
+tc = T.TrainConfig(
+    steps=STEPS,
+    lr=3e-3,
+    clip_len=3,
+    max_objects=2,
+    image_size=S_RUN,
+    ckpt_every=STEPS,
+    min_pixels=100,
+    min_points=20,
+)
 t0 = time.perf_counter()
-ckpt, model = T.train(tc, run_dir, data=str(seq_dir), model_config=T.tiny_config(image_size=S_RUN), rerun=False,
-                      progress=False)
+ckpt, model = T.train(
+    tc, run_dir, data=str(seq_dir), model_config=T.tiny_config(image_size=S_RUN), rerun=False, progress=False
+)
 dt = time.perf_counter() - t0
-log = list(csv.DictReader(open(run_dir / "train_log.csv")))
-nb.print_table([{k: float(r[k]) if r[k] else None for k in ("step", "lr", "loss", "img_iou", "pts_iou", "sec_per_step")}
-                for r in log])
-print(f"{STEPS} steps in {dt:.1f} s; checkpoint {ckpt} ({sum(p.numel() for p in model.parameters())} parameters)")
+with open(run_dir / "train_log.csv") as f:
+    log = list(csv.DictReader(f))
+nb.print_table(
+    [
+        {
+            k: float(r[k]) if r[k] else None
+            for k in ("step", "lr", "loss", "img_iou", "pts_iou", "sec_per_step")
+        }
+        for r in log
+    ]
+)
+print(
+    f"{STEPS} steps in {dt:.1f} s; checkpoint {ckpt} ({sum(p.numel() for p in model.parameters())} parameters)"
+)
 for r in log:
     rr.set_time("step", sequence=int(r["step"]))
     for k in ("loss", "img_iou", "pts_iou"):
@@ -145,21 +205,28 @@ nb.image(nb.out_path("curves.png"), "figures/curves")
 nb.section("the shipped checkpoint's training")
 shipped_log = DEFAULT_CHECKPOINT.parent / "train_log.csv"
 if shipped_log.is_file():
-    rows = list(csv.DictReader(open(shipped_log)))
+    with open(shipped_log) as f:
+        rows = list(csv.DictReader(f))
     last = rows[-50:]
-    print(f"{len(rows)} steps; last 50: loss {np.mean([float(r['loss']) for r in last]):.3f}, training IoU image "
-          f"{np.mean([float(r['img_iou']) for r in last if r['img_iou']]):.2f}, "
-          f"LiDAR {np.mean([float(r['pts_iou']) for r in last if r['pts_iou']]):.2f}")
+    print(
+        f"{len(rows)} steps; last 50: loss {np.mean([float(r['loss']) for r in last]):.3f}, training IoU image "
+        f"{np.mean([float(r['img_iou']) for r in last if r['img_iou']]):.2f}, "
+        f"LiDAR {np.mean([float(r['pts_iou']) for r in last if r['pts_iou']]):.2f}"
+    )
     summary = DEFAULT_CHECKPOINT.parent / "training.json"
     if summary.is_file():
         info = json.loads(summary.read_text())
-        print(f"trained for {info.get('step')} steps in {info.get('train_seconds') or 0:.0f} s, "
-              f"peak memory {info.get('peak_rss_mb') or 0:.0f} MB")
+        print(
+            f"trained for {info.get('step')} steps in {info.get('train_seconds') or 0:.0f} s, "
+            f"peak memory {info.get('peak_rss_mb') or 0:.0f} MB"
+        )
     if not args.quick:
         T.plot_curves(shipped_log, nb.out_path("shipped_curves.png"))
         nb.image(nb.out_path("shipped_curves.png"), "figures/shipped_curves")
 else:
-    print(f"no {shipped_log} (the checkpoint is not trained yet); train with `python -m sam4d_lite.train --out runs/lite`")
+    print(
+        f"no {shipped_log} (the checkpoint is not trained yet); train with `python -m sam4d_lite.train --out runs/lite`"
+    )
 
 # %% Exercise 1: the focal loss (RetinaNet, as SAM). Complete `my_focal_loss(logits, target)`: with
 # p = sigmoid(logits), p_t = p where target is 1 and 1 - p where 0, CE the binary cross-entropy,

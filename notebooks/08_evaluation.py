@@ -29,13 +29,20 @@ import rerun as rr
 from data_synth import SceneConfig, generate_sequence
 from data_synth.splits import split_seeds
 from sam4d_lite import notebook as nb
-from sam4d_lite.evaluate import (KEYS, PROMPTS, markdown_table, run_cross_modal, run_semi, select_objects,
-                                 semi_scores)
+from sam4d_lite.evaluate import (
+    KEYS,
+    PROMPTS,
+    markdown_table,
+    run_cross_modal,
+    run_semi,
+    select_objects,
+    semi_scores,
+)
 from sam4d_lite.exercises import check
 from sam4d_lite.metrics import boundary_f, boundary_map, boundary_tolerance, iou
 
 args = nb.start("08_evaluation", __doc__)
-NUM_SEQ, NUM_FRAMES, MAX_OBJ = (1, 6, 2) if args.quick else (3, 20, 6)
+NUM_SEQ, NUM_FRAMES, MAX_OBJ = (1, 5, 2) if args.quick else (3, 20, 6)
 predictor, trained = nb.load_predictor(args.checkpoint)
 raw = [generate_sequence(SceneConfig(seed=s, num_frames=NUM_FRAMES)) for s in split_seeds("test")[:NUM_SEQ]]
 
@@ -44,10 +51,29 @@ raw = [generate_sequence(SceneConfig(seed=s, num_frames=NUM_FRAMES)) for s in sp
 # sidewalk, curb, terrain) are left out. Each object is prompted where it first appears (Table 2)
 # or on the frame where it is largest in the image (Table 1).
 nb.section("the objects")
-seqs = [(s, select_objects(s, "FRONT", max_objects=MAX_OBJ)) for s in raw]
-nb.print_table([{"sequence": i, "object": o.obj_id, "class": s.class_name(s.instance(o.obj_id).class_id),
-                 "first frame": o.first_frame, "seen first in": "+".join(o.first_modalities), "best frame": o.best_frame}
-                for i, (s, objs) in enumerate(seqs) for o in objs])
+THINGS = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
+
+
+def things_first(s, objs):
+    """select_objects keeps instance-id order (static stuff first); we show things first, to keep it short."""
+    return sorted(objs, key=lambda o: s.class_name(s.instance(o.obj_id).class_id) not in THINGS)[:MAX_OBJ]
+
+
+seqs = [(s, things_first(s, select_objects(s, "FRONT"))) for s in raw]
+nb.print_table(
+    [
+        {
+            "sequence": i,
+            "object": o.obj_id,
+            "class": s.class_name(s.instance(o.obj_id).class_id),
+            "first frame": o.first_frame,
+            "seen first in": "+".join(o.first_modalities),
+            "best frame": o.best_frame,
+        }
+        for i, (s, objs) in enumerate(seqs)
+        for o in objs
+    ]
+)
 print(f"{sum(len(o) for _, o in seqs)} objects in {len(seqs)} sequences of {NUM_FRAMES} frames")
 
 # %% Table 1: cross-modal prompting. A click (or 3 clicks, or a box) in one modality; scored in
@@ -73,9 +99,22 @@ print(f"({time.perf_counter() - t0:.1f} s)")
 # nothing is predicted), F (boundary F, same frames) and its NMP count.
 scores = semi_scores(predictor, seqs, "FRONT", "mask", progress=False)
 per = scores.per_object()
-nb.print_table([{"object": f"seq {k[0]} / {k[1]}", "image mIoU": r["miou"], "J": r["j"], "F": r["f"], "image NMP": r["nmp"],
-                 "LiDAR mIoU": per["pts"].get(k, {}).get("miou"), "LiDAR NMP": per["pts"].get(k, {}).get("nmp"),
-                 "frames": r["frames"]} for k, r in per["img"].items()], fmt=".2f")
+nb.print_table(
+    [
+        {
+            "object": f"seq {k[0]} / {k[1]}",
+            "image mIoU": r["miou"],
+            "J": r["j"],
+            "F": r["f"],
+            "image NMP": r["nmp"],
+            "LiDAR mIoU": per["pts"].get(k, {}).get("miou"),
+            "LiDAR NMP": per["pts"].get(k, {}).get("nmp"),
+            "frames": r["frames"],
+        }
+        for k, r in per["img"].items()
+    ],
+    fmt=".2f",
+)
 
 # %% Ablations at test time (Tables 4 and 6). "no-ego": the same weights with Eq. 8's ego-motion
 # switched off. "sam2-project": the image masks projected onto the LiDAR points (what SAM2 plus a
@@ -84,8 +123,13 @@ nb.print_table([{"object": f"seq {k[0]} / {k[1]}", "image mIoU": r["miou"], "J":
 nb.section("Tables 4 and 6: variants")
 variants = []
 for name in ("sam4d", "no-ego", "sam2-project"):
+    if name == "sam4d" and "mask" in [r["prompt"] for r in rows_semi]:  # already run for Table 2
+        variants.append({**next(r for r in rows_semi if r["prompt"] == "mask"), "variant": name})
+        continue
     predictor.model.config.use_ego_motion = name != "no-ego"
-    row = run_semi(predictor, seqs, "FRONT", kinds=("mask",), progress=False, project=name == "sam2-project")[0]
+    row = run_semi(predictor, seqs, "FRONT", kinds=("mask",), progress=False, project=name == "sam2-project")[
+        0
+    ]
     variants.append({**row, "variant": name})
 predictor.model.config.use_ego_motion = True
 print(markdown_table("variant", variants, "sam4d"))
@@ -100,21 +144,36 @@ if not trained:
 # it. Without the tolerance (bound_th = 0) a one-pixel shift already looks like a failure.
 nb.section("boundary F")
 s0, objs0 = seqs[0]
-fr = s0.frames[objs0[0].best_frame]
+fr = s0.frames[objs0[0].best_frame]  # the first object (a thing when there is one), where it is largest
 gt = fr.instance_maps["FRONT"] == objs0[0].obj_id
+
+
+def shift_right(mask, k):
+    """The mask moved k pixels to the right (no wrap-around)."""
+    out = np.zeros_like(mask)
+    out[:, k:] = mask[:, : mask.shape[1] - k]
+    return out
+
+
 print(f"tolerance for a {gt.shape[1]}x{gt.shape[0]} image: {boundary_tolerance(gt.shape)} px")
 rows = []
 for shift in (0, 1, 2, 3, 5, 8):
-    pred = np.roll(gt, shift, axis=1)
-    rows.append({"shift px": shift, "IoU (J)": iou(pred, gt), "boundary F": boundary_f(pred, gt),
-                 "F without tolerance": boundary_f(pred, gt, bound_th=0.0)})
+    pred = shift_right(gt, shift)
+    rows.append(
+        {
+            "shift px": shift,
+            "IoU (J)": iou(pred, gt),
+            "boundary F": boundary_f(pred, gt),
+            "F without tolerance": boundary_f(pred, gt, bound_th=0.0),
+        }
+    )
 nb.print_table(rows, fmt=".3f")
 plt = nb.matplotlib()
 fig, ax = plt.subplots(1, 2, figsize=(8, 4))
 ax[0].imshow(fr.images["FRONT"])
 ax[0].imshow(np.ma.masked_where(~gt, gt), alpha=0.5, cmap="autumn")
 ax[0].set_title("the true mask")
-b_gt, b_pred = boundary_map(gt), boundary_map(np.roll(gt, 3, axis=1))
+b_gt, b_pred = boundary_map(gt), boundary_map(shift_right(gt, 3))
 ax[1].imshow(np.stack([b_pred, b_gt, np.zeros_like(b_gt)], -1).astype(float))
 ax[1].set_title("boundaries: truth (green), shifted by 3 px (red)")
 for a in ax:

@@ -83,13 +83,10 @@ def demo(argv: list[str]) -> int:
     print(f"clicking on car instance {car} at pixel ({u:.0f}, {v:.0f}) in the {camera} image of frame 0")
 
     rr.script_setup(a, "sam4d_lite_demo")
-    try:
-        from data_synth.view import log_sequence
+    from data_synth.view import log_sequence
 
-        log_sequence(seq, rr)
-    except ImportError:  # pragma: no cover - the viewer module is optional for the demo
-        pass
-    rr.log("world/ego", mask_annotation_context(rr, [car]), static=True)
+    log_sequence(seq)  # world, ego poses, cameras with their images, LiDAR by class, boxes
+    rr.log(f"world/ego/{camera}/image/pred_mask", mask_annotation_context(rr, [car]), static=True)
 
     t1 = time.perf_counter()
     state = predictor.init_state(seq, camera=camera)

@@ -143,8 +143,11 @@ def _compare(expected: Any, got: Any, rtol: float, atol: float, path: str = "out
     """None when ``got`` matches ``expected``; else a dict describing the first difference."""
     if isinstance(expected, (tuple, list)):
         if not isinstance(got, (tuple, list)):
-            return {"path": path, "why": f"{path} should be a {type(expected).__name__} of {len(expected)} values "
-                                          f"({_describe(expected)}), got {_describe(got)}"}
+            return {
+                "path": path,
+                "why": f"{path} should be a {type(expected).__name__} of {len(expected)} values "
+                f"({_describe(expected)}), got {_describe(got)}",
+            }
         if len(got) != len(expected):
             return {"path": path, "why": f"{path} should hold {len(expected)} values, got {len(got)}"}
         for i, (e, g) in enumerate(zip(expected, got)):
@@ -160,7 +163,10 @@ def _compare(expected: Any, got: Any, rtol: float, atol: float, path: str = "out
     except Exception:  # noqa: BLE001 - anything not array-like
         return {"path": path, "why": f"{path} should be {_describe(expected)}, got {type(got).__name__}"}
     if g.dtype == object or g.dtype.kind not in "biuf":
-        return {"path": path, "why": f"{path} should hold numbers ({_describe(expected)}), got {_describe(got)}"}
+        return {
+            "path": path,
+            "why": f"{path} should hold numbers ({_describe(expected)}), got {_describe(got)}",
+        }
     if e.shape != g.shape:
         why = f"{path} has shape {g.shape}, expected {e.shape}"
         if e.ndim == 1 and e.size <= 24 and g.ndim == 1 and g.size <= 24:
@@ -180,8 +186,9 @@ def _compare(expected: Any, got: Any, rtol: float, atol: float, path: str = "out
     max_err = float(err[finite].max()) if finite.any() else float("nan")
     where = f" at index {idx}" if idx else ""
     n_bad, n = int(bad.sum()), int(bad.size)
-    why = (f"{path}{where}: expected {_fmt_num(e[idx])}, got {_fmt_num(g[idx])}"
-           + (f" ({n_bad} of {n} values differ, largest difference {max_err:.3g})" if n > 1 else ""))
+    why = f"{path}{where}: expected {_fmt_num(e[idx])}, got {_fmt_num(g[idx])}" + (
+        f" ({n_bad} of {n} values differ, largest difference {max_err:.3g})" if n > 1 else ""
+    )
     if np.isnan(gf).any() and not np.isnan(ef).any():
         why += "; your output contains NaN"
     if e.ndim == 1 and e.size <= 24:
@@ -191,8 +198,11 @@ def _compare(expected: Any, got: Any, rtol: float, atol: float, path: str = "out
 
 def _argument_names(fn: Callable, n: int) -> list[str]:
     try:
-        params = [p.name for p in inspect.signature(fn).parameters.values()
-                  if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)]
+        params = [
+            p.name
+            for p in inspect.signature(fn).parameters.values()
+            if p.kind in (p.POSITIONAL_ONLY, p.POSITIONAL_OR_KEYWORD)
+        ]
     except (TypeError, ValueError):
         params = []
     return (params + [f"arg{i}" for i in range(len(params), n)])[:n]
@@ -203,7 +213,13 @@ def _describe_inputs(ex: Exercise, args: tuple, kwargs: dict, index: tuple = ())
     lines = []
     for name, a in [*zip(names, args), *kwargs.items()]:
         a = _to_numpy(a)
-        if isinstance(a, np.ndarray) and a.dtype == bool and a.ndim == 2 and a.shape[0] <= 16 and a.shape[1] <= 40:
+        if (
+            isinstance(a, np.ndarray)
+            and a.dtype == bool
+            and a.ndim == 2
+            and a.shape[0] <= 16
+            and a.shape[1] <= 40
+        ):
             art = "\n".join("      " + "".join("#" if v else "." for v in row) for row in a)
             lines.append(f"    {name} = (H, W) = {a.shape}, # = True\n{art}")
         elif isinstance(a, np.ndarray):
@@ -225,7 +241,9 @@ def _matches(a: Any, b: Any, ex: Exercise) -> bool:
 # ---------------------------------------------------------------------------------- checking
 
 
-def check(name: str, fn: Callable, *, trials: int | None = None, seed: int = 0, quiet: bool = False) -> CheckResult:
+def check(
+    name: str, fn: Callable, *, trials: int | None = None, seed: int = 0, quiet: bool = False
+) -> CheckResult:
     """Grade ``fn`` against exercise ``name``'s reference on random inputs; print and return the result.
 
     Arguments:
@@ -243,8 +261,14 @@ def check(name: str, fn: Callable, *, trials: int | None = None, seed: int = 0, 
 
     if name not in EXERCISES:
         if name in RESERVED:
-            return done(CheckResult(name, False, False, f"exercise {name}: no reference registered yet "
-                                                        f"(reserved for {RESERVED[name]})"))
+            return done(
+                CheckResult(
+                    name,
+                    False,
+                    False,
+                    f"exercise {name}: no reference registered yet (reserved for {RESERVED[name]})",
+                )
+            )
         raise KeyError(f"no exercise named {name!r}; known: {sorted(EXERCISES)}")
     ex = EXERCISES[name]
     rng = np.random.default_rng(seed)
@@ -257,23 +281,31 @@ def check(name: str, fn: Callable, *, trials: int | None = None, seed: int = 0, 
         except NotImplementedError:
             return done(CheckResult(name, False, False, f"exercise {name}: not done yet ({ex.summary})"))
         except Exception as exc:  # noqa: BLE001 - report any crash of the student's code
-            msg = (f"exercise {name}: FAILED, your function raised {type(exc).__name__}: {exc}\n"
-                   f"  on the input\n{_describe_inputs(ex, args, kwargs)}")
+            msg = (
+                f"exercise {name}: FAILED, your function raised {type(exc).__name__}: {exc}\n"
+                f"  on the input\n{_describe_inputs(ex, args, kwargs)}"
+            )
             return done(CheckResult(name, False, True, msg, {"trial": trial, "error": exc}))
         diff = _compare(expected, got, ex.rtol, ex.atol)
         if diff is None:
             continue
-        msg = [f"exercise {name}: FAILED on input {trial + 1} of {n}", f"  {diff['why']}",
-               "  on the input", _describe_inputs(ex, args, kwargs, diff.get("index", ()))]
+        msg = [
+            f"exercise {name}: FAILED on input {trial + 1} of {n}",
+            f"  {diff['why']}",
+            "  on the input",
+            _describe_inputs(ex, args, kwargs, diff.get("index", ())),
+        ]
         for wrong, explanation in ex.mistakes:
             try:
                 if _matches(wrong(*copy.deepcopy(args), **copy.deepcopy(kwargs)), got, ex):
                     msg.append(f"  hint: {explanation}")
                     break
-            except Exception:  # noqa: BLE001 - a mistake that does not apply to this input
+            except Exception:  # noqa: BLE001, S112 - a mistake that does not apply to this input
                 continue
         return done(CheckResult(name, False, True, "\n".join(msg), {"trial": trial, **diff}))
-    return done(CheckResult(name, True, True, f"exercise {name}: passed ({n} random inputs match the library)"))
+    return done(
+        CheckResult(name, True, True, f"exercise {name}: passed ({n} random inputs match the library)")
+    )
 
 
 # ---------------------------------------------------------------------------------- input helpers
@@ -285,9 +317,13 @@ def _rotation(rng: np.random.Generator, full: bool = True) -> np.ndarray:
         q = rng.normal(size=4)
         q /= np.linalg.norm(q)
         w, x, y, z = q
-        return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                         [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                         [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+        return np.array(
+            [
+                [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+            ]
+        )
     a = rng.uniform(-np.pi, np.pi)
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -302,7 +338,9 @@ def _pose(rng: np.random.Generator, scale: float = 20.0, full: bool = True) -> n
 
 def _intrinsics(rng: np.random.Generator, W: int = 256, H: int = 192) -> np.ndarray:
     f = rng.uniform(150, 400)
-    return np.array([[f, 0, (W - 1) / 2 + rng.uniform(-5, 5)], [0, f * rng.uniform(0.95, 1.05), (H - 1) / 2], [0, 0, 1]])
+    return np.array(
+        [[f, 0, (W - 1) / 2 + rng.uniform(-5, 5)], [0, f * rng.uniform(0.95, 1.05), (H - 1) / 2], [0, 0, 1]]
+    )
 
 
 def _camera_to_lidar(rng: np.random.Generator) -> np.ndarray:
@@ -318,7 +356,9 @@ def _camera_to_lidar(rng: np.random.Generator) -> np.ndarray:
     return T
 
 
-def _masks(rng: np.random.Generator, shape: tuple[int, ...], kind: str = "blobs") -> tuple[np.ndarray, np.ndarray]:
+def _masks(
+    rng: np.random.Generator, shape: tuple[int, ...], kind: str = "blobs"
+) -> tuple[np.ndarray, np.ndarray]:
     """A true mask and an imperfect prediction of it: a shifted, grown or shrunk rectangle pair."""
     if len(shape) == 1:
         gt = rng.random(shape) < rng.uniform(0.1, 0.6)
@@ -356,7 +396,11 @@ def _register_all() -> None:
 
     # -- 00 tour ---------------------------------------------------------------------------------
     def iou_inputs(rng, trial):
-        shape = (4, 5) if trial == 0 else [(rng.integers(5, 40), rng.integers(5, 40)), (rng.integers(10, 500),)][trial % 2]
+        shape = (
+            (4, 5)
+            if trial == 0
+            else [(rng.integers(5, 40), rng.integers(5, 40)), (rng.integers(10, 500),)][trial % 2]
+        )
         pred, gt = _masks(rng, tuple(int(s) for s in shape))
         if trial == 2:  # both empty: nothing to find, nothing found
             pred, gt = np.zeros_like(pred), np.zeros_like(gt)
@@ -366,13 +410,26 @@ def _register_all() -> None:
         u = np.logical_or(pred, gt).sum()
         return float(np.logical_and(pred, gt).sum() / u) if u else 0.0
 
-    register(Exercise(
-        "iou", metrics.iou, iou_inputs, notebook="00_tour",
-        summary="iou(pred, gt) -> float: |pred & gt| / |pred | gt| of two boolean masks, 1.0 when both are empty",
-        mistakes=((iou_zero_when_empty, "when both masks are empty the union is 0: the IoU is defined as 1 "
-                                        "(nothing to find, nothing found), as DAVIS's db_eval_iou does"),
-                  (lambda p, g: float(np.logical_and(p, g).sum() / max(1, np.sum(g))),
-                   "that is the recall |pred & gt| / |gt|; the IoU divides by the union |pred | gt|"))))
+    register(
+        Exercise(
+            "iou",
+            metrics.iou,
+            iou_inputs,
+            notebook="00_tour",
+            summary="iou(pred, gt) -> float: |pred & gt| / |pred | gt| of two boolean masks, 1.0 when both are empty",
+            mistakes=(
+                (
+                    iou_zero_when_empty,
+                    "when both masks are empty the union is 0: the IoU is defined as 1 "
+                    "(nothing to find, nothing found), as DAVIS's db_eval_iou does",
+                ),
+                (
+                    lambda p, g: float(np.logical_and(p, g).sum() / max(1, np.sum(g))),
+                    "that is the recall |pred & gt| / |gt|; the IoU divides by the union |pred | gt|",
+                ),
+            ),
+        )
+    )
 
     # -- 01 synthetic scenes ---------------------------------------------------------------------
     def project_inputs(rng, trial):
@@ -387,11 +444,24 @@ def _register_all() -> None:
         pix = cam @ K.T
         return pix[:, :2] / pix[:, 2:3], cam[:, 2]
 
-    register(Exercise(
-        "project", project, project_inputs, notebook="01_synthetic_scenes", rtol=1e-6, atol=1e-6,
-        summary="project(xyz_lidar (N,3), K (3,3), camera_to_lidar (4,4)) -> (uv (N,2) pixels, z (N,) depth)",
-        mistakes=((project_wrong_extrinsic, "camera_to_lidar maps camera coordinates to the LiDAR frame; to go "
-                                            "from the LiDAR into the camera use its inverse (geometry.se3_inverse)"),)))
+    register(
+        Exercise(
+            "project",
+            project,
+            project_inputs,
+            notebook="01_synthetic_scenes",
+            rtol=1e-6,
+            atol=1e-6,
+            summary="project(xyz_lidar (N,3), K (3,3), camera_to_lidar (4,4)) -> (uv (N,2) pixels, z (N,) depth)",
+            mistakes=(
+                (
+                    project_wrong_extrinsic,
+                    "camera_to_lidar maps camera coordinates to the LiDAR frame; to go "
+                    "from the LiDAR into the camera use its inverse (geometry.se3_inverse)",
+                ),
+            ),
+        )
+    )
 
     def rays_inputs(rng, trial):
         if trial == 0:
@@ -404,15 +474,26 @@ def _register_all() -> None:
 
     def rays_bottom_first(channels, elevation_deg, columns):
         lo, hi = np.radians(elevation_deg)
-        el, az = np.meshgrid(np.linspace(lo, hi, channels), np.pi - 2 * np.pi * (np.arange(columns) + 0.5) / columns,
-                             indexing="ij")
+        el, az = np.meshgrid(
+            np.linspace(lo, hi, channels),
+            np.pi - 2 * np.pi * (np.arange(columns) + 0.5) / columns,
+            indexing="ij",
+        )
         return np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], -1).reshape(-1, 3)
 
-    register(Exercise(
-        "lidar_rays", rays_reference, rays_inputs, notebook="01_synthetic_scenes",
-        summary="lidar_rays(channels, (elev_low_deg, elev_high_deg), columns) -> (channels*columns, 3) unit "
-                "directions: top beam first, azimuth pi - 2 pi (c + 0.5) / columns",
-        mistakes=((rays_bottom_first, "rows go from the top beam (highest elevation) down, like a range image"),)))
+    register(
+        Exercise(
+            "lidar_rays",
+            rays_reference,
+            rays_inputs,
+            notebook="01_synthetic_scenes",
+            summary="lidar_rays(channels, (elev_low_deg, elev_high_deg), columns) -> (channels*columns, 3) unit "
+            "directions: top beam first, azimuth pi - 2 pi (c + 0.5) / columns",
+            mistakes=(
+                (rays_bottom_first, "rows go from the top beam (highest elevation) down, like a range image"),
+            ),
+        )
+    )
 
     # -- 02 LiDAR encoder ------------------------------------------------------------------------
     def offsets_inputs(rng, trial):
@@ -422,13 +503,27 @@ def _register_all() -> None:
         r = range(-(k // 2), k // 2 + 1)
         return torch.tensor([(a, b, c) for a in r for b in r for c in r])
 
-    register(Exercise(
-        "kernel_offsets", sparse.kernel_offsets, offsets_inputs, notebook="02_lidar_encoder", trials=5,
-        summary="kernel_offsets(kernel_size) -> (k^3, 3) ints in [-p, k-1-p]^3, p = (k-1)//2, z fastest",
-        mistakes=((offsets_symmetric, "for an even kernel the range is not symmetric: d in [-p, k-1-p] with "
-                                      "p = (k-1)//2 (k=2 gives 0 and 1), as dense conv3d's padding p reads it"),
-                  (lambda k: sparse.kernel_offsets(k).flip(1),
-                   "the order must follow a dense weight's (kx, ky, kz): x slowest, z fastest"))))
+    register(
+        Exercise(
+            "kernel_offsets",
+            sparse.kernel_offsets,
+            offsets_inputs,
+            notebook="02_lidar_encoder",
+            trials=5,
+            summary="kernel_offsets(kernel_size) -> (k^3, 3) ints in [-p, k-1-p]^3, p = (k-1)//2, z fastest",
+            mistakes=(
+                (
+                    offsets_symmetric,
+                    "for an even kernel the range is not symmetric: d in [-p, k-1-p] with "
+                    "p = (k-1)//2 (k=2 gives 0 and 1), as dense conv3d's padding p reads it",
+                ),
+                (
+                    lambda k: sparse.kernel_offsets(k).flip(1),
+                    "the order must follow a dense weight's (kx, ky, kz): x slowest, z fastest",
+                ),
+            ),
+        )
+    )
 
     def voxel_inputs(rng, trial):
         n = 6 if trial == 0 else int(rng.integers(20, 400))
@@ -453,20 +548,26 @@ def _register_all() -> None:
         p2v[inside] = inv
         return coords, p2v
 
-    register(Exercise(
-        "voxelize", voxel_reference, voxel_inputs, notebook="02_lidar_encoder",
-        summary="voxelize(xyz (N,3), voxel_size, point_range) -> (coords (V,3) unique, lexicographic; "
-                "point_to_voxel (N,), -1 outside the half-open range)",
-        mistakes=((voxel_round, "a voxel index is floor((x - lo) / voxel_size), not round(...)"),)))
+    register(
+        Exercise(
+            "voxelize",
+            voxel_reference,
+            voxel_inputs,
+            notebook="02_lidar_encoder",
+            summary="voxelize(xyz (N,3), voxel_size, point_range) -> (coords (V,3) unique, lexicographic; "
+            "point_to_voxel (N,), -1 outside the half-open range)",
+            mistakes=((voxel_round, "a voxel index is floor((x - lo) / voxel_size), not round(...)"),),
+        )
+    )
 
     def conv_inputs(rng, trial):
         k = 3 if trial % 2 == 0 else int(rng.choice([1, 3, 5]))
         n_side, V = (3, 5) if trial == 0 else (6, int(rng.integers(10, 120)))
-        cells = rng.choice(n_side ** 3, size=min(V, n_side ** 3), replace=False)
+        cells = rng.choice(n_side**3, size=min(V, n_side**3), replace=False)
         coords = np.stack(np.unravel_index(np.sort(cells), (n_side,) * 3), 1)
         cin, cout = (1, 1) if trial == 0 else (int(rng.integers(1, 6)), int(rng.integers(1, 6)))
         feats = torch.from_numpy(rng.normal(size=(len(coords), cin)).astype(np.float32))
-        weight = torch.from_numpy(rng.normal(size=(k ** 3, cin, cout)).astype(np.float32))
+        weight = torch.from_numpy(rng.normal(size=(k**3, cin, cout)).astype(np.float32))
         return (torch.from_numpy(coords).long(), feats, weight), {}
 
     def conv_reference(coords, feats, weight):
@@ -479,12 +580,24 @@ def _register_all() -> None:
     def conv_flipped(coords, feats, weight):
         return conv_reference(coords, feats, weight.flip(0))  # reads x[o - d]: a true convolution
 
-    register(Exercise(
-        "submanifold_conv", conv_reference, conv_inputs, notebook="02_lidar_encoder", rtol=1e-4, atol=1e-4,
-        summary="submanifold_conv(coords (V,3), feats (V,C_in), weight (k^3,C_in,C_out)) -> (V,C_out): "
-                "out[o] = sum_d feats[row of coords[o]+d] @ weight[d], d in kernel_offsets(k) order",
-        mistakes=((conv_flipped, "out[o] reads the voxel at o + d (cross-correlation, like dense conv3d), "
-                                 "not o - d"),)))
+    register(
+        Exercise(
+            "submanifold_conv",
+            conv_reference,
+            conv_inputs,
+            notebook="02_lidar_encoder",
+            rtol=1e-4,
+            atol=1e-4,
+            summary="submanifold_conv(coords (V,3), feats (V,C_in), weight (k^3,C_in,C_out)) -> (V,C_out): "
+            "out[o] = sum_d feats[row of coords[o]+d] @ weight[d], d in kernel_offsets(k) order",
+            mistakes=(
+                (
+                    conv_flipped,
+                    "out[o] reads the voxel at o + d (cross-correlation, like dense conv3d), not o - d",
+                ),
+            ),
+        )
+    )
 
     # -- 03 UMPE ---------------------------------------------------------------------------------
     def sine_inputs(rng, trial):
@@ -497,7 +610,7 @@ def _register_all() -> None:
     def sine_precedence_bug(x, num_feats, temperature=10000.0):
         # The SAM4D public code's dim_t: `temperature ** 2 * j / num_feats` (** binds first).
         j = torch.arange(num_feats // 2, dtype=torch.float32)
-        freqs = 2 * math.pi / (temperature ** 2 * j / num_feats)
+        freqs = 2 * math.pi / (temperature**2 * j / num_feats)
         a = x.float()[..., None] * freqs
         return torch.stack((a.sin(), a.cos()), -1).flatten(-3)
 
@@ -506,15 +619,31 @@ def _register_all() -> None:
         a = x.float()[..., None] * (2 * math.pi / temperature ** (2 * j / num_feats))
         return torch.cat((a.sin(), a.cos()), -1).flatten(-2)
 
-    register(Exercise(
-        "sine_encoding", umpe.sine_encoding, sine_inputs, notebook="03_umpe", rtol=1e-4, atol=1e-5,
-        summary="sine_encoding(x (...,k) in [0,1], num_feats, temperature) -> (..., k*num_feats): per "
-                "coordinate, interleaved sin/cos of x * 2pi / temperature ** (2j / num_feats)",
-        mistakes=((sine_precedence_bug, "that is the SAM4D public code's precedence bug: `temperature ** 2 * j / "
-                                        "num_feats` is (temperature**2) * j / num_feats; write "
-                                        "temperature ** (2 * j / num_feats)"),
-                  (sine_not_interleaved, "channels interleave sin and cos per frequency: sin f0, cos f0, sin f1, "
-                                         "... (torch.stack(..., -1).flatten), not all sines then all cosines"))))
+    register(
+        Exercise(
+            "sine_encoding",
+            umpe.sine_encoding,
+            sine_inputs,
+            notebook="03_umpe",
+            rtol=1e-4,
+            atol=1e-5,
+            summary="sine_encoding(x (...,k) in [0,1], num_feats, temperature) -> (..., k*num_feats): per "
+            "coordinate, interleaved sin/cos of x * 2pi / temperature ** (2j / num_feats)",
+            mistakes=(
+                (
+                    sine_precedence_bug,
+                    "that is the SAM4D public code's precedence bug: `temperature ** 2 * j / "
+                    "num_feats` is (temperature**2) * j / num_feats; write "
+                    "temperature ** (2 * j / num_feats)",
+                ),
+                (
+                    sine_not_interleaved,
+                    "channels interleave sin and cos per frequency: sin f0, cos f0, sin f1, "
+                    "... (torch.stack(..., -1).flatten), not all sines then all cosines",
+                ),
+            ),
+        )
+    )
 
     def lift_inputs(rng, trial):
         K, c2l = _intrinsics(rng), _camera_to_lidar(rng)
@@ -528,25 +657,51 @@ def _register_all() -> None:
     def lift_inverse_extrinsic(uv, depth, K, c2l):
         return lift(uv, depth, K, geometry.se3_inverse(c2l))
 
-    register(Exercise(
-        "lift", lift, lift_inputs, notebook="03_umpe", rtol=1e-6, atol=1e-6,
-        summary="lift(uv (N,2), depth (N,), K, camera_to_lidar) -> (N,3): Eq. 2, T_c^l K^-1 [u d, v d, d, 1]^T",
-        mistakes=((lift_no_depth, "the ray K^-1 [u, v, 1] is the point at depth 1: multiply by the depth d"),
-                  (lift_inverse_extrinsic, "camera_to_lidar already maps camera points into the LiDAR frame; "
-                                           "do not invert it"))))
+    register(
+        Exercise(
+            "lift",
+            lift,
+            lift_inputs,
+            notebook="03_umpe",
+            rtol=1e-6,
+            atol=1e-6,
+            summary="lift(uv (N,2), depth (N,), K, camera_to_lidar) -> (N,3): Eq. 2, T_c^l K^-1 [u d, v d, d, 1]^T",
+            mistakes=(
+                (lift_no_depth, "the ray K^-1 [u, v, 1] is the point at depth 1: multiply by the depth d"),
+                (
+                    lift_inverse_extrinsic,
+                    "camera_to_lidar already maps camera points into the LiDAR frame; do not invert it",
+                ),
+            ),
+        )
+    )
 
     # -- 04 MCMA ---------------------------------------------------------------------------------
     def rel_inputs(rng, trial):
         return (_pose(rng, full=trial % 2 == 0), _pose(rng, full=trial % 2 == 0)), {}
 
-    register(Exercise(
-        "relative_pose", relative_pose, rel_inputs, notebook="04_mcma", rtol=1e-7, atol=1e-7,
-        summary="relative_pose(lidar_to_world_t, lidar_to_world_src) -> T_{t<-src} (4,4): maps points of "
-                "frame src into frame t",
-        mistakes=((lambda Lt, Ls: relative_pose(Ls, Lt),
-                   "inverted: inv(L_src) @ L_t maps frame t into frame src; T_{t<-src} = inv(L_t) @ L_src"),
-                  (lambda Lt, Ls: Ls @ np.linalg.inv(Lt), "order: first L_src (src -> world), then inv(L_t) "
-                                                          "(world -> t): inv(L_t) @ L_src"))))
+    register(
+        Exercise(
+            "relative_pose",
+            relative_pose,
+            rel_inputs,
+            notebook="04_mcma",
+            rtol=1e-7,
+            atol=1e-7,
+            summary="relative_pose(lidar_to_world_t, lidar_to_world_src) -> T_{t<-src} (4,4): maps points of "
+            "frame src into frame t",
+            mistakes=(
+                (
+                    lambda Lt, Ls: relative_pose(Ls, Lt),
+                    "inverted: inv(L_src) @ L_t maps frame t into frame src; T_{t<-src} = inv(L_t) @ L_src",
+                ),
+                (
+                    lambda Lt, Ls: Ls @ np.linalg.inv(Lt),
+                    "order: first L_src (src -> world), then inv(L_t) (world -> t): inv(L_t) @ L_src",
+                ),
+            ),
+        )
+    )
 
     def align_inputs(rng, trial):
         n = 3 if trial == 0 else int(rng.integers(5, 300))
@@ -557,33 +712,58 @@ def _register_all() -> None:
     def align_reference(xyz, T_t_from_src):
         return _align_memory(xyz, T_t_from_src, use_ego_motion=True)
 
-    register(Exercise(
-        "align_memory", align_reference, align_inputs, notebook="04_mcma", rtol=1e-5, atol=1e-4,
-        summary="align_memory(xyz (S,3) in frame t', T_t_from_src (4,4)) -> (S,3) in frame t: Eq. 8's "
-                "T_{t<-t'}(x) = R x + t",
-        mistakes=((lambda xyz, T: _align_memory(xyz, geometry.se3_inverse(T), True),
-                   "the ego-motion is applied inverted: you moved the points by T_{t'<-t}; use T_{t<-t'} as given"),
-                  (lambda xyz, T: xyz.double() @ T[:3, :3] + T[:3, 3],
-                   "rotate with R (x @ R.T), not R^T"),
-                  (lambda xyz, T: xyz.double() @ T[:3, :3].T, "the translation T[:3, 3] is missing"))))
+    register(
+        Exercise(
+            "align_memory",
+            align_reference,
+            align_inputs,
+            notebook="04_mcma",
+            rtol=1e-5,
+            atol=1e-4,
+            summary="align_memory(xyz (S,3) in frame t', T_t_from_src (4,4)) -> (S,3) in frame t: Eq. 8's "
+            "T_{t<-t'}(x) = R x + t",
+            mistakes=(
+                (
+                    lambda xyz, T: _align_memory(xyz, geometry.se3_inverse(T), True),
+                    "the ego-motion is applied inverted: you moved the points by T_{t'<-t}; use T_{t<-t'} as given",
+                ),
+                (lambda xyz, T: xyz.double() @ T[:3, :3] + T[:3, 3], "rotate with R (x @ R.T), not R^T"),
+                (lambda xyz, T: xyz.double() @ T[:3, :3].T, "the translation T[:3, 3] is missing"),
+            ),
+        )
+    )
 
     # -- 05 prompts and decoder ------------------------------------------------------------------
     def pix_inputs(rng, trial):
         n = 2 if trial == 0 else int(rng.integers(1, 50))
-        W, H = (256, 256) if trial == 0 else (int(rng.choice([96, 256, 320])), int(rng.choice([64, 180, 256])))
+        W, H = (
+            (256, 256) if trial == 0 else (int(rng.choice([96, 256, 320])), int(rng.choice([64, 180, 256])))
+        )
         S = 128
-        uv = torch.from_numpy(np.stack([rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)], 1).astype(np.float32))
+        uv = torch.from_numpy(
+            np.stack([rng.uniform(0, W - 1, n), rng.uniform(0, H - 1, n)], 1).astype(np.float32)
+        )
         if trial == 0:
             uv = torch.tensor([[0.0, 0.0], [255.0, 127.5]])
         return (uv, S / W, S / H), {}
 
-    register(Exercise(
-        "model_pixels", camera_to_model_pixels, pix_inputs, notebook="05_prompts_decoder",
-        summary="model_pixels(uv (P,2) camera pixels, sx, sy) -> (P,2) pixels of the resized model image, "
-                "pixel centres at integer coordinates",
-        mistakes=((lambda uv, sx, sy: uv * uv.new_tensor([sx, sy]),
-                   "pixel centres sit at integer coordinates: pixel u covers [u - 0.5, u + 0.5], so it maps "
-                   "to (u + 0.5) * s - 0.5, not u * s"),)))
+    register(
+        Exercise(
+            "model_pixels",
+            camera_to_model_pixels,
+            pix_inputs,
+            notebook="05_prompts_decoder",
+            summary="model_pixels(uv (P,2) camera pixels, sx, sy) -> (P,2) pixels of the resized model image, "
+            "pixel centres at integer coordinates",
+            mistakes=(
+                (
+                    lambda uv, sx, sy: uv * uv.new_tensor([sx, sy]),
+                    "pixel centres sit at integer coordinates: pixel u covers [u - 0.5, u + 0.5], so it maps "
+                    "to (u + 0.5) * s - 0.5, not u * s",
+                ),
+            ),
+        )
+    )
 
     # -- 07 training -----------------------------------------------------------------------------
     def loss_inputs(rng, trial):
@@ -598,21 +778,44 @@ def _register_all() -> None:
         p_t = p * target + (1 - p) * (1 - target)
         return (ce * (1 - p_t) ** 2).mean(-1)
 
-    register(Exercise(
-        "focal_loss", train.sigmoid_focal, loss_inputs, notebook="07_training", rtol=1e-4, atol=1e-6,
-        summary="focal_loss(logits (...,L), target (...,L)) -> (...,): mean over L of "
-                "alpha_t (1 - p_t)^2 CE, alpha = 0.25 on positives, 0.75 on negatives",
-        mistakes=((focal_no_alpha, "the alpha weighting is missing: 0.25 for target 1, 0.75 for target 0"),)))
+    register(
+        Exercise(
+            "focal_loss",
+            train.sigmoid_focal,
+            loss_inputs,
+            notebook="07_training",
+            rtol=1e-4,
+            atol=1e-6,
+            summary="focal_loss(logits (...,L), target (...,L)) -> (...,): mean over L of "
+            "alpha_t (1 - p_t)^2 CE, alpha = 0.25 on positives, 0.75 on negatives",
+            mistakes=(
+                (focal_no_alpha, "the alpha weighting is missing: 0.25 for target 1, 0.75 for target 0"),
+            ),
+        )
+    )
 
     def dice_no_smoothing(logits, target):
         p = torch.sigmoid(logits)
         return 1 - 2 * (p * target).sum(-1) / (p.sum(-1) + target.sum(-1))
 
-    register(Exercise(
-        "dice_loss", train.dice, loss_inputs, notebook="07_training", rtol=1e-4, atol=1e-6,
-        summary="dice_loss(logits (...,L), target (...,L)) -> (...,): 1 - (2 sum(p t) + 1) / (sum p + sum t + 1)",
-        mistakes=((dice_no_smoothing, "add 1 to the numerator and the denominator: it keeps an empty target "
-                                      "finite and matches the library"),)))
+    register(
+        Exercise(
+            "dice_loss",
+            train.dice,
+            loss_inputs,
+            notebook="07_training",
+            rtol=1e-4,
+            atol=1e-6,
+            summary="dice_loss(logits (...,L), target (...,L)) -> (...,): 1 - (2 sum(p t) + 1) / (sum p + sum t + 1)",
+            mistakes=(
+                (
+                    dice_no_smoothing,
+                    "add 1 to the numerator and the denominator: it keeps an empty target "
+                    "finite and matches the library",
+                ),
+            ),
+        )
+    )
 
     # -- 08 evaluation ---------------------------------------------------------------------------
     def bmap_inputs(rng, trial):
@@ -626,11 +829,22 @@ def _register_all() -> None:
         b[:-1, :] |= m[:-1, :] != m[1:, :]
         return b
 
-    register(Exercise(
-        "boundary_map", metrics.boundary_map, bmap_inputs, notebook="08_evaluation",
-        summary="boundary_map(mask (H,W)) -> (H,W) bool: pixels that differ from their right, bottom or "
-                "bottom-right neighbour (DAVIS seg2bmap)",
-        mistakes=((bmap_4_neighbours, "the bottom-right (diagonal) neighbour counts too, as in DAVIS's seg2bmap"),)))
+    register(
+        Exercise(
+            "boundary_map",
+            metrics.boundary_map,
+            bmap_inputs,
+            notebook="08_evaluation",
+            summary="boundary_map(mask (H,W)) -> (H,W) bool: pixels that differ from their right, bottom or "
+            "bottom-right neighbour (DAVIS seg2bmap)",
+            mistakes=(
+                (
+                    bmap_4_neighbours,
+                    "the bottom-right (diagonal) neighbour counts too, as in DAVIS's seg2bmap",
+                ),
+            ),
+        )
+    )
 
     def bf_inputs(rng, trial):
         shape = (12, 12) if trial == 0 else (int(rng.integers(20, 90)), int(rng.integers(20, 90)))
@@ -644,41 +858,72 @@ def _register_all() -> None:
     def bf_no_tolerance(pred, gt):
         return metrics.boundary_f(pred, gt, bound_th=0.0)  # a radius-0 disk: exact pixel matches only
 
-    register(Exercise(
-        "boundary_f", metrics.boundary_f, bf_inputs, notebook="08_evaluation", rtol=1e-6, atol=1e-6,
-        summary="boundary_f(pred, gt) -> float: DAVIS boundary F; boundary pixels match within "
-                "ceil(0.008 * image diagonal) pixels",
-        mistakes=((bf_no_tolerance, "the boundaries are compared without a tolerance: a boundary pixel counts as "
-                                    "matched when the other boundary lies within ceil(0.008 x diagonal) pixels "
-                                    "(dilate it with a disk of that radius, metrics.disk)"),)))
+    register(
+        Exercise(
+            "boundary_f",
+            metrics.boundary_f,
+            bf_inputs,
+            notebook="08_evaluation",
+            rtol=1e-6,
+            atol=1e-6,
+            summary="boundary_f(pred, gt) -> float: DAVIS boundary F; boundary pixels match within "
+            "ceil(0.008 * image diagonal) pixels",
+            mistakes=(
+                (
+                    bf_no_tolerance,
+                    "the boundaries are compared without a tolerance: a boundary pixel counts as "
+                    "matched when the other boundary lies within ceil(0.008 x diagonal) pixels "
+                    "(dilate it with a disk of that radius, metrics.disk)",
+                ),
+            ),
+        )
+    )
 
     # -- 09 prototyping --------------------------------------------------------------------------
     def select_inputs(rng, trial):
         n = 5 if trial == 0 else int(rng.integers(3, 30))
         frames = rng.choice(40, size=n, replace=False)
         prompted = [int(f) for f in frames[: max(1, n // 5)]]
-        unprompted = [int(f) for f in frames[max(1, n // 5):]]
+        unprompted = [int(f) for f in frames[max(1, n // 5) :]]
         t = int(rng.integers(0, 40))
-        kw = dict(max_unprompted=int(rng.integers(1, 6)), max_prompted=int(rng.integers(1, 3)),
-                  keep=int(rng.integers(4, 17)), reverse=bool(trial % 3 == 2))
+        kw = dict(
+            max_unprompted=int(rng.integers(1, 6)),
+            max_prompted=int(rng.integers(1, 3)),
+            keep=int(rng.integers(4, 17)),
+            reverse=bool(trial % 3 == 2),
+        )
         return (sorted(prompted), sorted(unprompted), t), kw
 
-    def select_reference(prompted, unprompted, frame_idx, max_unprompted=4, max_prompted=2, keep=16, reverse=False):
+    def select_reference(
+        prompted, unprompted, frame_idx, max_unprompted=4, max_prompted=2, keep=16, reverse=False
+    ):
         bank = MemoryBank(max_unprompted=max_unprompted, max_prompted=max_prompted, keep=keep)
         for f in [*prompted, *unprompted]:  # straight into the store: selection is the exercise, not eviction
             bank.entries[f] = MemoryEntry(f, f in prompted, None, {}, {}, {})
         return np.array([e.frame_idx for e in bank.select(frame_idx, reverse)], dtype=np.int64)
 
-    def select_no_window(prompted, unprompted, frame_idx, max_unprompted=4, max_prompted=2, keep=16, reverse=False):
+    def select_no_window(
+        prompted, unprompted, frame_idx, max_unprompted=4, max_prompted=2, keep=16, reverse=False
+    ):
         return select_reference(prompted, unprompted, frame_idx, max_unprompted, max_prompted, 10**6, reverse)
 
-    register(Exercise(
-        "memory_select", select_reference, select_inputs, notebook="09_prototyping",
-        summary="memory_select(prompted frames, unprompted frames, frame_idx, max_unprompted, max_prompted, keep, "
-                "reverse) -> frame indices: up to M prompted (closest first, not frame_idx itself), then up to N "
-                "unprompted walking back from frame_idx (forward when reverse), at most keep frames away",
-        mistakes=((select_no_window, "unprompted frames more than `keep` frames away from frame_idx are not "
-                                     "looked at"),)))
+    register(
+        Exercise(
+            "memory_select",
+            select_reference,
+            select_inputs,
+            notebook="09_prototyping",
+            summary="memory_select(prompted frames, unprompted frames, frame_idx, max_unprompted, max_prompted, keep, "
+            "reverse) -> frame indices: up to M prompted (closest first, not frame_idx itself), then up to N "
+            "unprompted walking back from frame_idx (forward when reverse), at most keep frames away",
+            mistakes=(
+                (
+                    select_no_window,
+                    "unprompted frames more than `keep` frames away from frame_idx are not looked at",
+                ),
+            ),
+        )
+    )
 
 
 _register_all()

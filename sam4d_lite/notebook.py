@@ -20,14 +20,15 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["finish", "figure", "load_predictor", "log_prediction", "print_table", "section", "start"]
+__all__ = ["figure", "finish", "image", "load_predictor", "matplotlib", "out_path", "print_table", "section", "start"]
 
 DEFAULT_OUT = Path("out/notebooks")
 _state: dict = {}
 
 
-def start(name: str, doc: str | None = None, argv: list[str] | None = None,
-          add_arguments=None) -> argparse.Namespace:
+def start(
+    name: str, doc: str | None = None, argv: list[str] | None = None, add_arguments=None
+) -> argparse.Namespace:
     """Parse the notebook's arguments, open its Rerun recording and log ``doc`` as its description.
 
     ``add_arguments(parser)`` may add the notebook's own flags. Returns the parsed arguments; the
@@ -88,7 +89,9 @@ def print_table(rows: list[dict] | list[list], headers: list[str] | None = None,
         return str(v)
 
     cells = [[cell(v) for v in r] for r in rows]
-    widths = [max(len(str(h)), *(len(r[i]) for r in cells)) if cells else len(str(h)) for i, h in enumerate(headers)]
+    widths = [
+        max(len(str(h)), *(len(r[i]) for r in cells)) if cells else len(str(h)) for i, h in enumerate(headers)
+    ]
     print("  ".join(str(h).rjust(w) for h, w in zip(headers, widths)))
     for r in cells:
         print("  ".join(c.rjust(w) for c, w in zip(r, widths)))
@@ -102,7 +105,6 @@ def out_path(suffix: str) -> Path:
 def figure(fig, name: str, entity: str | None = None) -> Path:
     """Save a matplotlib figure as ``out/notebooks/NN_name_<name>.png`` and log it to Rerun."""
     import matplotlib.pyplot as plt
-    import rerun as rr
 
     path = out_path(f"{name}.png")
     fig.savefig(path, dpi=100, bbox_inches="tight")
@@ -151,33 +153,10 @@ def load_predictor(checkpoint: str | Path | None = None, device: str = "cpu"):
         predictor = SAM4DPredictor.from_checkpoint(path, device=device)
         print(f"model: trained checkpoint {path}")
         return predictor, True
-    print(f"WARNING: no checkpoint at {path}; using an untrained SAM4DLite(): the masks below will be "
-          "meaningless.\n         Train one with `python -m sam4d_lite.train --out runs/lite` and pass "
-          "--checkpoint runs/lite/last.pt.")
+    print(
+        f"WARNING: no checkpoint at {path}; using an untrained SAM4DLite(): the masks below will be "
+        "meaningless.\n         Train one with `python -m sam4d_lite.train --out runs/lite` and pass "
+        "--checkpoint runs/lite/last.pt."
+    )
     torch.manual_seed(0)
     return SAM4DPredictor(SAM4DLite(), device=device), False
-
-
-def log_prediction(seq, frame_idx: int, camera: str, obj_ids: list[int], img_masks, pts_masks,
-                   root: str = "world", name: str = "pred") -> None:
-    """Log predicted masks of one frame next to ``data_synth.view.log_sequence``'s entities: the
-    image masks as a segmentation image under the camera's pinhole (so it overlays the RGB), the
-    masked LiDAR points coloured per object. Object k gets class id k + 1
-    (``viz.mask_annotation_context``)."""
-    import rerun as rr
-
-    from .viz import obj_color
-
-    fr = seq.frames[frame_idx]
-    rr.set_time("frame", sequence=frame_idx)
-    if img_masks is not None:
-        seg = np.zeros(np.shape(img_masks)[1:], np.uint16)
-        for k, m in enumerate(np.asarray(img_masks)):
-            seg[m] = k + 1
-        rr.log(f"{root}/ego/{camera}/image/{name}_mask", rr.SegmentationImage(seg, opacity=0.6))
-    if pts_masks is not None:
-        pm = np.asarray(pts_masks)
-        sel = pm.any(0) if len(pm) else np.zeros(len(fr.points), bool)
-        owner = pm[:, sel].argmax(0) if len(pm) else np.zeros(0, int)
-        colors = np.array([obj_color(int(k)) for k in owner], np.uint8).reshape(-1, 3)
-        rr.log(f"{root}/ego/{name}_points", rr.Points3D(fr.points[sel], colors=colors, radii=0.12))

@@ -342,12 +342,13 @@ def mask_prompt_logits(model: SAM4DLite, m: str, mask: torch.Tensor, feats) -> t
 class TrainConfig:
     """The training recipe (Table A1, scaled to a 2-core CPU)."""
 
-    steps: int = 1200
+    steps: int = 450
     lr: float = 2e-3
     weight_decay: float = 0.01
     grad_clip: float = 1.0
     pct_start: float = 0.4
     clip_len: int = 8
+    curriculum: float = 0.3
     max_objects: int = 4
     seed: int = 0
     ckpt_every: int = 50
@@ -360,6 +361,18 @@ class TrainConfig:
     min_points: int = 20
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
+
+
+def curriculum_length(step: int, tc: TrainConfig) -> int:
+    """Clip length at a step: from 2 frames up to ``clip_len`` over the first ``curriculum``
+    fraction of the run. Our addition to the recipe: SAM4D starts from SAM2's weights, we start
+    from scratch, and with 8-frame clips at once the unprompted frames (7 of 8, which a fresh
+    model cannot track) teach it only to predict nothing. Short clips first make single-frame
+    segmentation, then tracking, learnable; and the early steps are cheaper."""
+    if tc.curriculum <= 0 or tc.clip_len <= 2:
+        return tc.clip_len
+    frac = min(1.0, step / (tc.curriculum * tc.steps))
+    return int(round(2 + (tc.clip_len - 2) * frac))
 
 
 def _dist_info() -> tuple[int, int]:
@@ -458,6 +471,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
             break
         rng = np.random.default_rng((tc.seed, step, rank))
         clip = ds.sample(rng)
+        clip.frames = clip.frames[: curriculum_length(step, tc)]
         loss, logs = run_clip(model, clip, rng, tc.sim, tc.weights)
         opt.zero_grad(set_to_none=True)  # an unused parameter is skipped, the same way after a resume
         loss.backward()

@@ -83,15 +83,16 @@ def save_strip(path, tiles: list[np.ndarray], ncols: int = 6, labels: list[str] 
 
 def log_masks(rr, seq, frame_idx: int, camera: str, obj_ids: list[int], img_masks: np.ndarray | None,
               pts_masks: np.ndarray | None, prefix: str = "world") -> None:
-    """Log one frame's predicted masks to Rerun: a segmentation image under the camera and the
-    masked LiDAR points, coloured per object (class id = object slot + 1)."""
+    """Log one frame's predicted masks to Rerun: a segmentation image under the camera's pinhole
+    (``data_synth.view``'s layout: ``world/ego/NAME/image``) and the masked LiDAR points, coloured
+    per object (class id = object slot + 1, see ``mask_annotation_context``)."""
     fr = seq.frames[frame_idx]
     rr.set_time("frame", sequence=frame_idx)
     if img_masks is not None and len(obj_ids):
         seg = np.zeros(img_masks.shape[1:], np.uint16)
         for i, m in enumerate(img_masks):
             seg[m] = i + 1
-        rr.log(f"{prefix}/ego/{camera}/pred_mask", rr.SegmentationImage(seg))
+        rr.log(f"{prefix}/ego/{camera}/image/pred_mask", rr.SegmentationImage(seg))
     if pts_masks is not None and len(obj_ids):
         any_m = pts_masks.any(0)
         colors = np.stack([obj_color(int(np.argmax(pts_masks[:, j]))) for j in np.nonzero(any_m)[0]]) if any_m.any() else None

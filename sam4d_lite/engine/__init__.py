@@ -9,14 +9,62 @@
 CLI: ``python -m sam4d_lite.engine --data DIR --out DIR2``.
 """
 
-from .fusion import FusedMasklet, FusionConfig, FusionResult, dbscan, fuse_masklets, project_masklets, vote_rate
+from .fusion import (
+                      FusedMasklet,
+                      FusionConfig,
+                      FusionResult,
+                      dbscan,
+                      fuse_masklets,
+                      project_masklets,
+                      vote_rate,
+)
 from .masklets import VFM, Detection, ModelVFM, NoisyOracle, OracleErrors, VideoMasklets, video_masklets
-from .pipeline import EngineConfig, EngineResult, evaluate_engine, masklets_json, pseudo_sequence, run_engine, write_output
-from .recon4d import (MappingTable, Reconstruction4D, cast_rays, lidar_pixel_correspondences, pose_error,
-                      reconstruct_4d, solve_pnp)
+from .pipeline import (
+                      EngineConfig,
+                      EngineResult,
+                      evaluate_engine,
+                      masklets_json,
+                      pseudo_sequence,
+                      run_engine,
+                      write_output,
+)
+from .recon4d import (
+                      MappingTable,
+                      Reconstruction4D,
+                      cast_rays,
+                      lidar_pixel_correspondences,
+                      pose_error,
+                      reconstruct_4d,
+                      solve_pnp,
+)
 
-__all__ = ["Detection", "EngineConfig", "EngineResult", "FusedMasklet", "FusionConfig", "FusionResult", "MappingTable",
-           "ModelVFM", "NoisyOracle", "OracleErrors", "Reconstruction4D", "VFM", "VideoMasklets", "cast_rays", "dbscan",
-           "evaluate_engine", "fuse_masklets", "lidar_pixel_correspondences", "masklets_json", "pose_error",
-           "project_masklets", "pseudo_sequence", "reconstruct_4d", "run_engine", "solve_pnp", "video_masklets",
-           "vote_rate", "write_output"]
+__all__ = [
+                      "VFM",
+                      "Detection",
+                      "EngineConfig",
+                      "EngineResult",
+                      "FusedMasklet",
+                      "FusionConfig",
+                      "FusionResult",
+                      "MappingTable",
+                      "ModelVFM",
+                      "NoisyOracle",
+                      "OracleErrors",
+                      "Reconstruction4D",
+                      "VideoMasklets",
+                      "cast_rays",
+                      "dbscan",
+                      "evaluate_engine",
+                      "fuse_masklets",
+                      "lidar_pixel_correspondences",
+                      "masklets_json",
+                      "pose_error",
+                      "project_masklets",
+                      "pseudo_sequence",
+                      "reconstruct_4d",
+                      "run_engine",
+                      "solve_pnp",
+                      "video_masklets",
+                      "vote_rate",
+                      "write_output",
+]

@@ -31,6 +31,7 @@ into the video masks (SAM2 + projection).
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
@@ -286,7 +287,7 @@ def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: Fusion
             for m in np.unique(ufk // (sequence.num_frames + 1)):
                 s = ufk // (sequence.num_frames + 1) == m
                 ref_frames[int(m)] = int(ufk[s][np.argmax(fcnt[s])] % (sequence.num_frames + 1))
-        for a, b in zip(bounds[:-1], bounds[1:]):
+        for a, b in itertools.pairwise(bounds):
             m = int(mid[a])
             grouped[m] = (uk[a:b] % max(V, 1), cnt[a:b], ref_frames[m])
     for m in it:
@@ -314,9 +315,9 @@ def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: Fusion
         size = np.asarray(A.sum(1)).ravel()
         for a, b, n in zip(inter.row, inter.col, inter.data):
             ma, mb = ids_all[a], ids_all[b]
-            if a < b and camera_of[ma] != camera_of[mb] and class_of[ma] == class_of[mb]:
-                if n / min(size[a], size[b]) >= cfg.merge_threshold:
-                    uf.union(a, b)
+            if (a < b and camera_of[ma] != camera_of[mb] and class_of[ma] == class_of[mb]
+                    and n / min(size[a], size[b]) >= cfg.merge_threshold):
+                uf.union(a, b)
     groups: dict[int, list[int]] = {}
     for m in ids_all:
         groups.setdefault(uf.find(idx[m]), []).append(m)
@@ -367,7 +368,8 @@ def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: Fusion
     # 3.4 voxels to points
     point_labels, frames_pts = [], [set() for _ in range(nf + 1)]
     for t, fr in enumerate(sequence.frames):
-        vox = recon.voxel_of_points(t, fr.points, fr.boxes)
+        vox = recon.point_voxels[t] if len(recon.point_voxels[t]) == len(fr.points) else \
+            recon.voxel_of_points(t, fr.points, fr.boxes)
         lab = np.where(vox >= 0, owner[np.maximum(vox, 0)], 0).astype(np.int32)
         point_labels.append(lab)
         for f in np.unique(lab):

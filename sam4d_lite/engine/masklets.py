@@ -36,8 +36,18 @@ from data_synth.classes import CLASSES, THING_CLASS_IDS
 
 from ..evaluate import GROUND_CLASSES
 
-__all__ = ["Detection", "ModelVFM", "NoisyOracle", "OracleErrors", "VFM", "VideoMasklets", "labelled_class_ids",
-           "mask_box", "mask_iou_matrix", "video_masklets"]
+__all__ = [
+    "VFM",
+    "Detection",
+    "ModelVFM",
+    "NoisyOracle",
+    "OracleErrors",
+    "VideoMasklets",
+    "labelled_class_ids",
+    "mask_box",
+    "mask_iou_matrix",
+    "video_masklets",
+]
 
 
 def labelled_class_ids(exclude: tuple[str, ...] = GROUND_CLASSES) -> tuple[int, ...]:

@@ -25,8 +25,15 @@ from data_synth.sequence import InstanceInfo, Sequence
 
 from .fusion import FusionConfig, FusionResult, fuse_masklets, project_masklets
 from .masklets import VFM, NoisyOracle, OracleErrors, VideoMasklets, labelled_class_ids, video_masklets
-from .recon4d import (MappingTable, Reconstruction4D, cast_rays, lidar_pixel_correspondences, pose_error,
-                      reconstruct_4d, solve_pnp)
+from .recon4d import (
+    MappingTable,
+    Reconstruction4D,
+    cast_rays,
+    lidar_pixel_correspondences,
+    pose_error,
+    reconstruct_4d,
+    solve_pnp,
+)
 from .report import label_scores, plot_statistics, self_score_quality, summarise
 
 __all__ = ["EngineConfig", "EngineResult", "evaluate_engine", "masklets_json", "pseudo_sequence", "run_engine",
@@ -128,7 +135,7 @@ def run_engine(sequence: Sequence, *, config: EngineConfig | None = None, vfm: V
         cam = sequence.cameras[c]
         xyz, uv = lidar_pixel_correspondences(sequence.frames[cfg.pnp_frame], cam, seed=cfg.seed)
         extrinsics[c] = solve_pnp(xyz, uv, cam.K, seed=cfg.seed)
-        pnp_err[c] = {**pose_error(extrinsics[c], cam.camera_to_lidar), "correspondences": int(len(xyz))}
+        pnp_err[c] = {**pose_error(extrinsics[c], cam.camera_to_lidar), "correspondences": len(xyz)}
         frames = range(sequence.num_frames)
         if progress:
             from tqdm import tqdm
@@ -158,7 +165,7 @@ def masklets_json(sequence: Sequence, result: EngineResult) -> list[dict]:
     cameras, class, and the mean image area (pixels per frame where it has pixels)."""
     lut = _fused_lut(result)
     area_sum: dict[int, int] = {}
-    for c, v in result.videos.items():
+    for v in result.videos.values():
         for t in range(sequence.num_frames):
             u, n = np.unique(lut[v.labels[t]], return_counts=True)
             for f, k in zip(u.tolist(), n.tolist()):
@@ -249,7 +256,9 @@ def evaluate_engine(sequence: Sequence, result: EngineResult) -> dict:
     The LiDAR scores count the points a camera can see: those whose voxel is observed by some
     labelled camera on some frame (a camera-driven engine cannot label the rest, e.g. the side of
     a car the FRONT camera never sees); the other points are ignored in both truth and labels.
-    ``*_all_points`` repeat the scores over every point."""
+    ``*_all_points`` repeat the scores over every point. ``*_kept`` score the masklets that pass
+    the paper's training filter (score and volume, supp. C.1), naive projection on the same
+    objects (the video masklets merged into them)."""
     fcfg = result.config.fusion
     true_ids = {i.id for i in sequence.instances if i.class_id in labelled_class_ids()}
     rep: dict = {"step1_image": {}}
@@ -263,7 +272,7 @@ def evaluate_engine(sequence: Sequence, result: EngineResult) -> dict:
             seen[tab.voxel_ids] = True
     observable = []
     for t, f in enumerate(sequence.frames):
-        vox = result.recon.voxel_of_points(t, f.points, f.boxes)
+        vox = result.recon.point_voxels[t]
         observable.append((vox >= 0) & seen[np.maximum(vox, 0)])
     pts_all = [np.asarray(f.point_instance) for f in sequence.frames]
     pts_truth = [np.where(o, g, 0) for o, g in zip(observable, pts_all)]
@@ -271,15 +280,20 @@ def evaluate_engine(sequence: Sequence, result: EngineResult) -> dict:
     naive = [np.where(o, p, 0) for o, p in zip(observable, naive_all)]
     fused_pred = [np.where(o, p, 0) for o, p in zip(observable, result.fusion.point_labels)]
     rep["observable_point_fraction"] = float(np.mean(np.concatenate(observable)))
-    rep["naive_lidar"] = summarise(label_scores(pts_truth, naive), truth=pts_truth, true_ids=true_ids)
+    naive_scores = label_scores(pts_truth, naive)
+    rep["naive_lidar"] = summarise(naive_scores, truth=pts_truth, true_ids=true_ids)
     fused_scores = label_scores(pts_truth, fused_pred)
     rep["fused_lidar"] = summarise(fused_scores, truth=pts_truth, true_ids=true_ids)
+    # the masklets the paper's filter keeps, and the same objects' video masklets projected naively
+    kept = [m for m in result.fusion.masklets if m.keep(min_score=fcfg.min_score, min_volume=fcfg.min_volume)]
+    rep["fused_lidar_kept"] = summarise(fused_scores, truth=pts_truth, true_ids=true_ids, ids={m.id for m in kept})
+    rep["naive_lidar_kept"] = summarise(naive_scores, truth=pts_truth, true_ids=true_ids,
+                                        ids={i for m in kept for i in m.members})
+    rep["fusion_gain_iou"] = rep["fused_lidar"]["mean_iou"] - rep["naive_lidar"]["mean_iou"]
+    rep["fusion_gain_iou_kept"] = rep["fused_lidar_kept"]["mean_iou"] - rep["naive_lidar_kept"]["mean_iou"]
     rep["naive_lidar_all_points"] = summarise(label_scores(pts_all, naive_all), truth=pts_all, true_ids=true_ids)
     rep["fused_lidar_all_points"] = summarise(label_scores(pts_all, result.fusion.point_labels), truth=pts_all,
                                               true_ids=true_ids)
-    kept = {m.id for m in result.fusion.masklets if m.keep(min_score=fcfg.min_score, min_volume=fcfg.min_volume)}
-    rep["fused_lidar_kept"] = summarise(fused_scores, truth=pts_truth, true_ids=true_ids, ids=kept)
-    rep["fusion_gain_iou"] = rep["fused_lidar"]["mean_iou"] - rep["naive_lidar"]["mean_iou"]
     fm = result.fusion.by_id()
     ids = [i for i in fused_scores if fm[i].volume > 0]
     rep["self_score"] = self_score_quality([fm[i].score for i in ids], [fused_scores[i]["iou"] for i in ids])

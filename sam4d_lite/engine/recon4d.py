@@ -115,6 +115,7 @@ class Reconstruction4D:
       poses: (T, C, 4, 4) body-to-LiDAR pose of each component per frame, NaN where it has no box.
       lidar_to_world: (T, 4, 4) ego poses.
       box_margin, ground_clearance: the point-in-box rule used to build it.
+      point_voxels: per frame, (N_t,) the voxel of each LiDAR point of the scans that built it.
     """
 
     voxel_size: float
@@ -129,14 +130,15 @@ class Reconstruction4D:
     lidar_to_world: np.ndarray
     box_margin: float
     ground_clearance: float
+    point_voxels: list[np.ndarray]
 
     @property
     def num_voxels(self) -> int:
-        return int(len(self.keys))
+        return len(self.keys)
 
     @property
     def num_frames(self) -> int:
-        return int(len(self.lidar_to_world))
+        return len(self.lidar_to_world)
 
     def _slices(self) -> np.ndarray:
         return np.searchsorted(self.component, np.arange(len(self.track_ids) + 2))
@@ -253,7 +255,9 @@ def reconstruct_4d(sequence, *, voxel_size: float = 0.1, box_margin: float = 0.1
         L = lidar_to_world[t]
         local[bg] = local[bg] @ L[:3, :3].T + L[:3, 3]
         all_keys.append(_pack(comp, np.floor(local / voxel_size).astype(np.int64)))
-    keys, hits = np.unique(np.concatenate(all_keys) if all_keys else np.zeros(0, np.int64), return_counts=True)
+    keys, inverse, hits = np.unique(np.concatenate(all_keys) if all_keys else np.zeros(0, np.int64),
+                                    return_inverse=True, return_counts=True)
+    point_voxels = np.split(inverse.ravel().astype(np.int64), np.cumsum([len(k) for k in all_keys])[:-1])
     comp, ijk = _unpack(keys)
     centres = (ijk + 0.5) * voxel_size
     dynamic = np.zeros(len(track_ids), bool)
@@ -265,7 +269,7 @@ def reconstruct_4d(sequence, *, voxel_size: float = 0.1, box_margin: float = 0.1
                             hits=hits.astype(np.int32), track_ids=track_ids,
                             class_ids=np.array([tracks[int(t)] for t in track_ids], np.int64), dynamic=dynamic,
                             poses=poses, lidar_to_world=lidar_to_world, box_margin=float(box_margin),
-                            ground_clearance=float(ground_clearance))
+                            ground_clearance=float(ground_clearance), point_voxels=point_voxels)
 
 
 # ------------------------------------------------------------------------------ camera poses by PnP
@@ -373,16 +377,21 @@ def cast_rays(recon: Reconstruction4D, *, frame: int, K: np.ndarray, camera_to_l
       near: voxels closer than this (metres, camera z) are ignored.
       max_level: coarsest pyramid level (cells of 2^max_level pixels) for the nearest voxels.
     """
-    ids, xyz = recon.positions(frame)
+    recon._check_frame(frame)
     l2c = se3_inverse(np.asarray(camera_to_lidar, np.float64))
-    cam = xyz @ l2c[:3, :3].T + l2c[:3, 3]
-    z = cam[:, 2]
-    front = z > near
-    ids, cam, z = ids[front], cam[front], z[front]
-    pix = cam @ np.asarray(K, np.float64).T  # the same as geometry.project, kept in numpy for speed
-    u, v = pix[:, 0] / z, pix[:, 1] / z
-    inside = (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
-    ids, u, v, z = ids[inside], u[inside], v[inside], z[inside]
+    Km = np.asarray(K, np.float64)
+    parts = []
+    for a, b, T in recon._transforms(frame, False):
+        M = l2c @ T  # component frame -> camera
+        C = recon.centres[a:b]
+        z = C @ M[2, :3] + M[2, 3]
+        front = np.flatnonzero(z > near)  # depth first: half the voxels are behind the camera
+        cam = C[front] @ M[:3, :3].T + M[:3, 3]
+        pix = cam @ Km.T  # the same as geometry.project, kept in numpy for speed
+        u, v = pix[:, 0] / cam[:, 2], pix[:, 1] / cam[:, 2]
+        inside = (u >= -0.5) & (u < width - 0.5) & (v >= -0.5) & (v < height - 0.5)
+        parts.append((front[inside] + a, u[inside], v[inside], cam[inside, 2]))
+    ids, u, v, z = (np.concatenate(x) for x in zip(*parts))
     f = float(np.sqrt(K[0][0] * K[1][1]))
     s = f * recon.voxel_size / z  # footprint in pixels
     level = np.clip(np.floor(np.log2(np.maximum(s, 1.0))), 0, max_level).astype(np.int64)

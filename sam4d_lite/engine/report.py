@@ -108,7 +108,7 @@ def self_score_quality(scores: list[float], ious: list[float]) -> dict:
     from scipy.stats import pearsonr, spearmanr
 
     s, y = np.asarray(scores, np.float64), np.asarray(ious, np.float64)
-    out = {"n": int(len(s))}
+    out = {"n": len(s)}
     if len(s) >= 3 and s.std() > 0 and y.std() > 0:
         out["pearson"] = float(pearsonr(s, y)[0])
         out["spearman"] = float(spearmanr(s, y)[0])
