@@ -25,6 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from .prompt_encoder import LayerNorm2d
+from .prompt_fields import NUM_FIELDS
 from .sparse import sparse_gather_parent
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -117,15 +118,18 @@ class ImageUpscaler(nn.Module):
         self.up1 = nn.ConvTranspose2d(d_model, d_model // 4, kernel_size=2, stride=2)
         self.norm1 = LayerNorm2d(d_model // 4)
         self.up2 = nn.ConvTranspose2d(d_model // 4, d_model // 8, kernel_size=2, stride=2)
+        self.field_proj = nn.Linear(NUM_FIELDS, d_model // 8)
 
-    def forward(self, tokens: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, frame: "FrameFeatures", fields: torch.Tensor | None = None) -> torch.Tensor:
         feats = frame.image
         B, _, D = tokens.shape
         h, w = feats.s16.shape[-2:]
         x = tokens.transpose(1, 2).reshape(B, D, h, w)
         x = F.gelu(self.norm1(self.up1(x) + feats.s8))
-        x = F.gelu(self.up2(x) + feats.s4)
-        return x.flatten(2).transpose(1, 2)
+        x = (self.up2(x) + feats.s4).flatten(2).transpose(1, 2)
+        if fields is not None:
+            x = x + self.field_proj(fields)
+        return F.gelu(x)
 
     @staticmethod
     def shape_masks(masks: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
@@ -143,8 +147,9 @@ class LidarUpscaler(nn.Module):
         self.norm1 = nn.LayerNorm(d_model // 4)
         self.up2 = nn.Linear(d_model // 4, d_model // 8)
         self.norm2 = nn.LayerNorm(d_model // 8)
+        self.field_proj = nn.Linear(NUM_FIELDS, d_model // 8)
 
-    def forward(self, tokens: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, frame: "FrameFeatures", fields: torch.Tensor | None = None) -> torch.Tensor:
         lid = frame.lidar
         parent8 = frame.cache("parent_s8", lambda: sparse_gather_parent(lid.s8, lid.s16))
         parent4 = frame.cache("parent_s4", lambda: sparse_gather_parent(lid.s4, lid.s8))
@@ -153,7 +158,8 @@ class LidarUpscaler(nn.Module):
         x = self.up2(x)[:, parent4] + lid.s4.feats  # (B, V4, D/8)
         x = F.gelu(self.norm2(x))
         idx = lid.point_to_s4.clamp(min=0)
-        return x[:, idx] + lid.point_feats
+        x = x[:, idx] + lid.point_feats
+        return x if fields is None else x + self.field_proj(fields)
 
     @staticmethod
     def shape_masks(masks: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
@@ -206,7 +212,7 @@ class MaskDecoder(nn.Module):
 
     def forward(self, tokens: dict[str, torch.Tensor], pos: dict[str, torch.Tensor],
                 dense: dict[str, torch.Tensor], sparse: torch.Tensor, frame: "FrameFeatures",
-                multimask: bool) -> DecoderOutput:
+                multimask: bool, fields: dict[str, torch.Tensor] | None = None) -> DecoderOutput:
         B = sparse.shape[0]
         mods = [m for m in self.modalities if m in tokens]
         lengths = [tokens[m].shape[1] for m in mods]
@@ -221,7 +227,7 @@ class MaskDecoder(nn.Module):
         sel = slice(1, None) if multimask else slice(0, 1)
         masks, ious, scores = {}, {}, {}
         for m, part in zip(mods, feat.split(lengths, dim=1)):
-            emb = self.upscale[m](part, frame)  # (B, L, D/8)
+            emb = self.upscale[m](part, frame, None if fields is None else fields[m])  # (B, L, D/8)
             hyper = torch.stack([h(mask_tok[:, i]) for i, h in enumerate(self.hyper[m])], dim=1)
             masks[m] = self.upscale[m].shape_masks((hyper @ emb.transpose(1, 2))[:, sel] + self.mask_bias[m], frame)
             ious[m] = self.iou_head[m](iou_tok)[:, sel]

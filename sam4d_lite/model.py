@@ -60,6 +60,7 @@ class SAM4DConfig:
     max_unprompted: int = 4
     max_prompted: int = 2
     use_ego_motion: bool = True
+    prompt_fields: bool = True  # our addition for from-scratch CPU training, see prompt_fields.py
 
     def __post_init__(self):
         self.modalities = tuple(self.modalities)
@@ -211,7 +212,7 @@ class SAM4DLite(nn.Module):
         self.mcma = MCMA(d_model=D, num_layers=cfg.mcma_layers, num_heads=cfg.num_heads, mem_dim=cfg.mem_dim,
                          ffn_dim=2 * D, modalities=mods, num_time_slots=cfg.max_unprompted + 1,
                          use_ego_motion=cfg.use_ego_motion)
-        self.prompt_encoder = PromptEncoder(d_model=D, umpe=self.umpe, modalities=mods)
+        self.prompt_encoder = PromptEncoder(d_model=D, umpe=self.umpe, modalities=mods, use_fields=cfg.prompt_fields)
         self.mask_decoder = MaskDecoder(d_model=D, modalities=mods, num_multimask=cfg.num_multimask,
                                         depth=cfg.decoder_depth, num_heads=cfg.num_heads, mlp_dim=4 * D)
         self.memory_encoder = MemoryEncoder(d_model=D, mem_dim=cfg.mem_dim, modalities=mods)
@@ -287,8 +288,8 @@ class SAM4DLite(nn.Module):
         memory = self.memory_tokens(frame, memories)
         B = len(prompts)
         cond = {m: x.expand(B, -1, -1) for m, x in self.mcma(frame.tokens, frame.pos, memory).items()}
-        sparse, dense = self.prompt_encoder(prompts, frame)
-        dec = self.mask_decoder(cond, frame.pos, dense, sparse, frame, multimask=multimask)
+        sparse, dense, fields = self.prompt_encoder(prompts, frame)
+        dec = self.mask_decoder(cond, frame.pos, dense, sparse, frame, multimask=multimask, fields=fields)
         masks, all_masks, best, tok = {}, {}, {}, {}
         ar = torch.arange(B, device=sparse.device)
         for m in self.modalities:

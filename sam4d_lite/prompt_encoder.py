@@ -27,6 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .prompt_fields import NUM_FIELDS, pool_fields_to_tokens, prompt_fields
 from .prompts import LABEL_PAD, ObjectPrompt
 from .sparse import SparseConv3d, SparseTensor, pool_to_voxels
 from .umpe import UMPE
@@ -114,12 +115,14 @@ class PromptEncoder(nn.Module):
       umpe: the model's UMPE module (shared with the features, so prompts and features live in one
         positional space).
       modalities: the modalities this model handles, e.g. ("img", "pts").
+      use_fields: also rasterise clicks and boxes into both modalities (``prompt_fields.py``).
     """
 
     num_labels = 4  # negative, positive, box corner A, box corner B
 
-    def __init__(self, *, d_model: int, umpe: UMPE, modalities: tuple[str, ...]):
+    def __init__(self, *, d_model: int, umpe: UMPE, modalities: tuple[str, ...], use_fields: bool = True):
         super().__init__()
+        self.use_fields = use_fields
         self.d_model = d_model
         self.modalities = tuple(modalities)
         self.umpe = umpe
@@ -130,6 +133,9 @@ class PromptEncoder(nn.Module):
         self.no_mask = nn.ParameterDict({m: nn.Parameter(torch.zeros(d_model)) for m in modalities})
         downsamplers = {"img": lambda: ImageMaskDownsampler(out_dim=d_model), "pts": lambda: LidarMaskDownsampler(out_dim=d_model)}
         self.mask_downsample = nn.ModuleDict({m: downsamplers[m]() for m in modalities})
+        # Prompt fields (prompt_fields.py, our addition) pooled onto the tokens, as a dense prompt.
+        if use_fields:
+            self.field_proj = nn.ModuleDict({m: nn.Linear(NUM_FIELDS, d_model) for m in modalities})
         # Box corners -> click coordinates: image corners are pixels already; LiDAR BEV corners get a height.
         self.box_lifters = {"img": lambda frame: None,
                             "pts": lambda frame: (lambda box: lidar_box_corners(box, frame.points))}
@@ -182,7 +188,15 @@ class PromptEncoder(nn.Module):
         return out
 
     def forward(self, prompts: list[ObjectPrompt | None], frame: "FrameFeatures"):
-        return self.encode_sparse(prompts, frame), self.encode_dense(prompts, frame)
+        """Sparse tokens (B, P, D), dense embeddings per modality (B, T_m, D) and the prompt
+        fields per modality (B, L_m, 3), None when ``use_fields`` is off."""
+        sparse, dense = self.encode_sparse(prompts, frame), self.encode_dense(prompts, frame)
+        fields = None
+        if self.use_fields:
+            fields = prompt_fields(prompts, frame, self.modalities)
+            pooled = pool_fields_to_tokens(fields, frame)
+            dense = {m: dense[m] + self.field_proj[m](pooled[m]) for m in dense}
+        return sparse, dense, fields
 
 
 __all__ = ["PromptEncoder", "LABEL_PAD", "lidar_box_corners", "LayerNorm2d"]
