@@ -208,7 +208,26 @@ class MaskDecoder(nn.Module):
         # RetinaNet's prior init: masks start at p = 0.01 everywhere, so that the first steps of a
         # from-scratch training do not spend themselves pushing every logit down under the focal loss.
         self.mask_bias = nn.ParameterDict({m: nn.Parameter(torch.tensor(-4.6)) for m in self.modalities})
+        # Prompt-field priors (prompt_fields.py; our addition for from-scratch CPU training): a
+        # learned gain per field channel on the logits (a click starts out meaning "here"), and a
+        # prototype term, the similarity of each pixel/point embedding to the mean embedding under
+        # the positive fields (a click starts out meaning "things that look like this").
+        self.field_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor([3.0, -3.0, 1.0])) for m in self.modalities})
+        self.proto_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor(4.0)) for m in self.modalities})
         self.score_head = nn.ModuleDict({m: MLP(d_model, d_model, 1) for m in self.modalities})
+
+    def field_priors(self, m: str, emb: torch.Tensor, fields: torch.Tensor) -> torch.Tensor:
+        """(B, L) logit priors from the prompt fields: gains on the fields plus the gained cosine
+        similarity to the prototype under the positive (and box) fields; 0 where there is none."""
+        prior = fields @ self.field_gain[m]
+        w = fields[..., 0] + 0.5 * fields[..., 2]  # (B, L)
+        has = w.sum(1) > 1e-3
+        centred = emb - emb.mean(1, keepdim=True)
+        unit = centred / centred.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+        proto = (w[..., None] * unit).sum(1) / w.sum(1, keepdim=True).clamp(min=1e-6)
+        proto = proto / proto.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+        sim = (unit @ proto[..., None])[..., 0]  # (B, L) in [-1, 1]
+        return prior + self.proto_gain[m] * sim * has[:, None].float()
 
     def forward(self, tokens: dict[str, torch.Tensor], pos: dict[str, torch.Tensor],
                 dense: dict[str, torch.Tensor], sparse: torch.Tensor, frame: "FrameFeatures",
@@ -229,7 +248,10 @@ class MaskDecoder(nn.Module):
         for m, part in zip(mods, feat.split(lengths, dim=1)):
             emb = self.upscale[m](part, frame, None if fields is None else fields[m])  # (B, L, D/8)
             hyper = torch.stack([h(mask_tok[:, i]) for i, h in enumerate(self.hyper[m])], dim=1)
-            masks[m] = self.upscale[m].shape_masks((hyper @ emb.transpose(1, 2))[:, sel] + self.mask_bias[m], frame)
+            logits = (hyper @ emb.transpose(1, 2))[:, sel] + self.mask_bias[m]
+            if fields is not None:
+                logits = logits + self.field_priors(m, emb, fields[m])[:, None]
+            masks[m] = self.upscale[m].shape_masks(logits, frame)
             ious[m] = self.iou_head[m](iou_tok)[:, sel]
             scores[m] = self.score_head[m](tok[:, self.modalities.index(m)]).squeeze(-1)
         return DecoderOutput(masks=masks, iou=ious, object_score=scores, mask_tokens=mask_tok[:, sel])
