@@ -113,7 +113,7 @@ cam = seq.cameras["FRONT"]
 S = model.config.image_size
 uv_model = camera_to_model_pixels(torch.tensor(img_click, dtype=torch.float32), S / cam.width, S / cam.height)
 prompt = ObjectPrompt({"img": ModalityPrompt(points=uv_model, labels=torch.tensor([1]))})
-sparse, dense = model.prompt_encoder([prompt], frame)
+sparse, dense, fields = model.prompt_encoder([prompt], frame)
 print(
     f"click at camera pixel {img_click[0].tolist()} -> model pixel {uv_model[0].numpy().round(2).tolist()} "
     f"(the {cam.width}x{cam.height} image is resized to {S}x{S})"
@@ -121,6 +121,8 @@ print(
 print(
     f"sparse prompt tokens {tuple(sparse.shape)} (click + LiDAR placeholder); dense: "
     + ", ".join(f"{m} {tuple(d.shape)}" for m, d in dense.items())
+    + "; prompt fields (sam4d-lite's addition, see sam4d_lite/prompt_fields.py): "
+    + ", ".join(f"{m} {tuple(f.shape)}" for m, f in (fields or {}).items())
 )
 out = model.track_step(frame, [prompt], [[]], multimask=True)
 cand_img = model.upsample_image_logits(out.all_masks["img"][0], frame) > 0  # (K, H, W)

@@ -34,7 +34,7 @@ from sam4d_lite.exercises import check
 from sam4d_lite.lidar_encoder import LidarEncoder, LidarFeatures
 from sam4d_lite.memory import MemoryBank
 from sam4d_lite.model import SAM4DLite
-from sam4d_lite.predictor import ObjectState, SAM4DPredictor
+from sam4d_lite.predictor import SAM4DPredictor
 
 args = nb.start("09_prototyping", __doc__)
 NUM_SEQ, NUM_FRAMES, MAX_OBJ, TRAIN_STEPS = (1, 6, 2, 2) if args.quick else (2, 20, 4, 40)
@@ -84,23 +84,14 @@ class PromptedOnlyBank(MemoryBank):
         return [e for e in super().select(frame_idx, reverse) if e.is_prompted]
 
 
-# %% Plugging it in. The predictor makes one bank per object in `_object`; a subclass that builds
-# our bank there is all it takes (everything else - prompts, propagation, memory attention - is
-# unchanged). `keep` is raised so that the strided rule's older frames are still stored.
+# %% Plugging it in. The predictor takes the bank class as an argument (`bank_cls`); everything
+# else - prompts, propagation, memory attention - is unchanged. `keep` is raised so that the
+# strided rule's older frames are still stored.
 
 
 def with_bank(bank_cls, base: SAM4DPredictor) -> SAM4DPredictor:
-    class Predictor(SAM4DPredictor):
-        def _object(self, state, obj_id):
-            if obj_id not in state.objects:
-                cfg = self.model.config
-                state.objects[obj_id] = ObjectState(
-                    obj_id,
-                    bank_cls(max_unprompted=cfg.max_unprompted, max_prompted=cfg.max_prompted, keep=32),
-                )
-            return state.objects[obj_id]
-
-    return Predictor(base.model, device=base.device)
+    keep32 = type(bank_cls.__name__, (bank_cls,), {"__init__": lambda self, **kw: bank_cls.__init__(self, keep=32, **kw)})
+    return SAM4DPredictor(base.model, device=base.device, bank_cls=keep32)
 
 
 # %% Benchmark against the default with the evaluation functions: the semi-supervised protocol of

@@ -33,6 +33,7 @@ import torch
 from .metrics import StreamScores, iou
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
+THING_CLASS_NAMES = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
 PROMPTS = ("1-click", "3-click", "5-click", "box", "mask")
 
 # The paper's Waymo figures (Tables 1, 2, 4, 6), shown beside ours.
@@ -91,7 +92,11 @@ def select_objects(seq, camera: str = "FRONT", min_pixels: int = 100, min_points
         mods = tuple(m for m, ok in (("img", px[first] >= min_pixels), ("pts", pt[first] >= min_points)) if ok)
         best = int(np.argmax(np.where(both, px, -1)))
         out.append(EvalObject(info.id, first, mods, best))
-    out.sort(key=lambda o: o.obj_id)
+    # Things (cars, pedestrians, ...) before stuff, so that --max-objects keeps what a user
+    # would prompt first; then by id, for a deterministic order.
+    things = {c.id for c in seq.classes if c.name in THING_CLASS_NAMES}
+    cls = {i.id: i.class_id for i in seq.instances}
+    out.sort(key=lambda o: (cls[o.obj_id] not in things, o.obj_id))
     return out[:max_objects] if max_objects else out
 
 

@@ -925,5 +925,34 @@ def _register_all() -> None:
         )
     )
 
+    # -- 06 data engine --------------------------------------------------------------------------
+    from .engine import fusion
+
+    def vote_inputs(rng, trial):
+        V = int(rng.integers(3, 30))
+        n = int(rng.integers(1, 200))
+        return (rng.integers(0, V - 1, n), rng.random(n) < 0.5, V), {}  # V - 1: some voxels unseen
+
+    def vote_counts(voxel_ids, in_mask, num_voxels):
+        return np.bincount(voxel_ids[in_mask], minlength=num_voxels).astype(np.float64)
+
+    def vote_over_n(voxel_ids, in_mask, num_voxels):
+        return vote_counts(voxel_ids, in_mask, num_voxels) / len(voxel_ids)
+
+    register(
+        Exercise(
+            "vote_rate",
+            fusion.vote_rate,
+            vote_inputs,
+            notebook="06_data_engine",
+            summary="vote_rate(voxel_ids (n,), in_mask (n,) bool, num_voxels) -> (V,) float: times a voxel was "
+            "mapped to the object / times it was observed, 0 where never observed",
+            mistakes=(
+                (vote_counts, "divide the mapped count by how often each voxel was observed"),
+                (vote_over_n, "the rate is per voxel: divide by that voxel's observations, not by all n"),
+            ),
+        )
+    )
+
 
 _register_all()

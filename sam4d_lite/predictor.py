@@ -92,9 +92,12 @@ class SAM4DPredictor:
     Arguments:
       model: a ``SAM4DLite``.
       device: where to run it ("cpu" or "cuda").
+      bank_cls: the memory bank class of each object (subclass ``MemoryBank`` to prototype a new
+        memory rule, e.g. another ``select``; notebook 09 does).
     """
 
-    def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu"):
+    def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank):
+        self.bank_cls = bank_cls
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.modalities = model.modalities
@@ -150,8 +153,8 @@ class SAM4DPredictor:
     def _object(self, state: InferenceState, obj_id: int) -> ObjectState:
         if obj_id not in state.objects:
             cfg = self.model.config
-            state.objects[obj_id] = ObjectState(obj_id, MemoryBank(max_unprompted=cfg.max_unprompted,
-                                                                   max_prompted=cfg.max_prompted))
+            state.objects[obj_id] = ObjectState(obj_id, self.bank_cls(max_unprompted=cfg.max_unprompted,
+                                                                      max_prompted=cfg.max_prompted))
         return state.objects[obj_id]
 
     def _to_model_pixels(self, uv: np.ndarray, state: InferenceState, name: str) -> torch.Tensor:

@@ -154,9 +154,10 @@ def step_loss(model: SAM4DLite, out: TrackOutput, frame, feats, w: LossWeights) 
     for m in model.modalities:
         present = (frame.img_present if m == "img" else frame.pts_present).float()
         logits, target = modality_targets(model, out, m, frame)
-        if m == "pts":  # only the points the encoder sees
+        if m == "pts":  # only the points the encoder sees; an object beyond its range is absent to it
             valid = feats.lidar.point_valid
             logits, target = logits[..., valid], target[..., valid]
+            present = present * (target.sum(-1) > 0).float()
         tgt = target[:, None].expand_as(logits)
         focal = sigmoid_focal(logits, tgt)  # (O, K)
         dl = dice(logits, tgt)
@@ -169,7 +170,7 @@ def step_loss(model: SAM4DLite, out: TrackOutput, frame, feats, w: LossWeights) 
         score_l = F.binary_cross_entropy_with_logits(out.object_score[m], present, reduction="none")
         per_obj = present * (mask_loss[ar, best] + w.iou * iou_l) + w.score * score_l
         total = total + per_obj.mean()
-        parts[f"{m}_mask"] = float((present * mask_loss[ar, best]).sum() / present.sum().clamp(min=1))
+        parts[f"{m}_mask"] = float((present * mask_loss[ar, best].detach()).sum() / present.sum().clamp(min=1))
         parts[f"{m}_iou"] = float((present * actual).sum() / present.sum().clamp(min=1))
     return total, parts
 
@@ -482,13 +483,14 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
                 dist.all_reduce(p.grad)
                 p.grad /= world
         torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
+        lr_used = sched.get_last_lr()[0]
         opt.step()
         sched.step()
         now = time.perf_counter()
         dt, t_last = now - t_last, now
         train_seconds += dt
         if rank == 0:
-            row = {"step": step + 1, "lr": sched.get_last_lr()[0], "loss": float(loss), "sec_per_step": dt, **logs}
+            row = {"step": step + 1, "lr": lr_used, "loss": float(loss), "sec_per_step": dt, **logs}
             bar.set_postfix(loss=f"{float(loss):.3f}", img=f"{logs.get('img_iou', 0):.2f}",
                             pts=f"{logs.get('pts_iou', 0):.2f}", s_it=f"{dt:.2f}")
             with open(csv_path, "a", newline="") as f:
