@@ -45,6 +45,7 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/synth.py
 	$(BIN)/python bench/predictor.py
+	$(BIN)/python bench/engine.py
 
 clean:
 	rm -rf $(VENV) out runs *.egg-info

@@ -4,6 +4,7 @@
                                           print per-frame IoU, write a Rerun recording and a PNG
     sam4d-lite train ...                  = python -m sam4d_lite.train ...
     sam4d-lite evaluate ...               = python -m sam4d_lite.evaluate ...
+    sam4d-lite engine ...                 = python -m sam4d_lite.engine ...
 """
 
 from __future__ import annotations
@@ -132,14 +133,14 @@ def main(argv: list[str] | None = None) -> int:
 
         train_main(rest)
         return 0
+    if cmd == "engine":
+        from .engine.__main__ import main as engine_main
+
+        return engine_main(rest) or 0
     if cmd == "evaluate":
         from .evaluate import main as eval_main
 
         return eval_main(rest) or 0
-    if cmd in ("annotate", "scene"):
-        from .apps import main as apps_main
-
-        return apps_main([cmd, *rest]) or 0
     if cmd not in commands:
         print(f"unknown command {cmd!r}; try: sam4d-lite --help", file=sys.stderr)
         return 2
