@@ -27,6 +27,7 @@ def atomic_torch_save(obj, path: str | Path) -> None:
             torch.save(obj, f)
             f.flush()
             os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a checkpoint is an ordinary, shareable file
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):

@@ -414,11 +414,13 @@ def prepare_sequences(data: str | None, cache: Path, tc: TrainConfig, labels: st
 def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labels: str = "truth",
           pseudo_dir: str | None = None, resume: bool = False, device: str = "cpu",
           model_config: SAM4DConfig | None = None, rerun: bool = True, progress: bool = True,
-          stop_after: int | None = None) -> tuple[Path, SAM4DLite]:
+          stop_after: int | None = None, init: str | Path | None = None) -> tuple[Path, SAM4DLite]:
     """Train; returns the checkpoint path (``out_dir/last.pt``) and the trained model.
 
     ``stop_after`` ends the run after that many steps without finishing the schedule, as an
-    interruption would (tests of ``resume`` use it)."""
+    interruption would (tests of ``resume`` use it). ``init``: start from the weights (and model
+    config) of a checkpoint, with a fresh optimizer and schedule: a second training stage or a
+    fine-tuning (Table 3)."""
     import torch.distributed as dist
     from tqdm import tqdm
 
@@ -436,7 +438,13 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     if resume and ckpt_path.is_file():
         state = load_checkpoint(ckpt_path)
         cfg = config_from_dict(state["config"])
+    init_state = None
+    if init is not None and state is None:
+        init_state = load_checkpoint(init)
+        cfg = config_from_dict(init_state["config"])
     model = build_sam4d(cfg, variant=tc.variant).to(device)
+    if init_state is not None:
+        model.load_state_dict(init_state["model"])
     if world > 1:  # every rank starts from rank 0's weights
         for p in model.parameters():
             dist.broadcast(p.data, src=0)
@@ -582,6 +590,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--labels", nargs="+", default=["truth"], metavar=("truth|pseudo", "DIR"),
                    help="'truth' (the generator's labels) or 'pseudo DIR' (the data engine's output)")
     p.add_argument("--resume", action="store_true", help="continue from OUT/last.pt")
+    p.add_argument("--init", help="start from this checkpoint's weights (a second stage, a fine-tuning)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--variant", default="sam4d", choices=["sam4d", "camera-only", "lidar-only", "no-ego"])
     p.add_argument("--image-size", type=int, default=256, help="model input resolution (the ablation's second one: 128)")
@@ -605,7 +614,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)
     path, _ = train(tc, a.out, data=a.data, labels=labels, pseudo_dir=a.labels[1] if labels == "pseudo" else None,
-                 resume=a.resume, device=a.device, model_config=cfg, rerun=not a.no_rerun)
+                 resume=a.resume, device=a.device, model_config=cfg, rerun=not a.no_rerun, init=a.init)
     if _dist_info()[0] == 0:
         plot_curves(Path(a.out) / "train_log.csv", Path(a.out) / "train_curves.png")
         print(f"checkpoint: {path}")
