@@ -467,6 +467,13 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     if rank == 0 and (start == 0 or not csv_path.is_file()):
         with open(csv_path, "w", newline="") as f:
             csv.writer(f).writerow(log_cols)
+    elif rank == 0:  # a run killed after its last checkpoint logged steps that will be redone
+        rows = list(csv.reader(open(csv_path)))
+        kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= start]
+        tmp = csv_path.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            csv.writer(f).writerows(kept)
+        os.replace(tmp, csv_path)
     if rerun and rank == 0:
         import rerun as rr
 
