@@ -446,9 +446,8 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
 
 
 def build_predictor(checkpoint: str | None, variant: str, device: str):
-    from .checkpoint import load_checkpoint
+    from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
-    from .checkpoint import config_from_dict
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
 
     ckpt = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT)

@@ -151,8 +151,8 @@ class LidarUpscaler(nn.Module):
 
     def forward(self, tokens: torch.Tensor, frame: "FrameFeatures", fields: torch.Tensor | None = None) -> torch.Tensor:
         lid = frame.lidar
-        parent8 = frame.cache("parent_s8", lambda: sparse_gather_parent(lid.s8, lid.s16))
-        parent4 = frame.cache("parent_s4", lambda: sparse_gather_parent(lid.s4, lid.s8))
+        parent8 = sparse_gather_parent(lid.s8, lid.s16)  # cached on the coordinate sets
+        parent4 = sparse_gather_parent(lid.s4, lid.s8)
         x = self.up1(tokens)[:, parent8] + lid.s8.feats  # (B, V8, D/4)
         x = F.gelu(self.norm1(x))
         x = self.up2(x)[:, parent4] + lid.s4.feats  # (B, V4, D/8)

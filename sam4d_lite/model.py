@@ -340,6 +340,17 @@ class SAM4DLite(nn.Module):
         return counts
 
 
+def mask_to_logits(modality: str, mask: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
+    """A given mask (prompt) as the decoder would output it: stride-4 logits for the image,
+    per-point logits for LiDAR, +-10 inside/outside. SAM2 keeps a mask prompt as the output of its
+    frame and as what the memory encoder sees; the predictor and the trainer both use this."""
+    mask = mask.float().to(frame.points.device)
+    if modality == "img":
+        h4, w4 = frame.image.s4.shape[-2:]
+        mask = F.interpolate(mask[None, None], size=(h4, w4), mode="bilinear", align_corners=False)[0, 0]
+    return (mask - 0.5) * 20.0
+
+
 def build_sam4d(config: SAM4DConfig | None = None, *, variant: str = "sam4d", **overrides) -> SAM4DLite:
     """The model of an ablation variant (Tables 4-6): ``sam4d``, ``camera-only``, ``lidar-only``, ``no-ego``."""
     cfg = config or SAM4DConfig.lite()

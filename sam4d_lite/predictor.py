@@ -30,7 +30,7 @@ import torch.nn.functional as F
 
 from . import geometry
 from .memory import MemoryBank
-from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels
+from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt, check_modality
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "sam4d_lite.pt"
@@ -249,7 +249,7 @@ class SAM4DPredictor:
         for m in self.modalities:  # a mask prompt is the output, as SAM2 does
             mp = prompt.by_modality.get(m)
             if mp is not None and mp.mask is not None and mp.points is None and mp.box is None:
-                override[m] = self._mask_to_logits(m, mp.mask, frame)[None]
+                override[m] = mask_to_logits(m, mp.mask, frame)[None]
         for m, v in override.items():
             out.masks[m] = v
             out.object_score[m] = torch.full_like(out.object_score[m], 10.0)
@@ -267,12 +267,6 @@ class SAM4DPredictor:
     def _prev_mask_prompt(self, m: str, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
         """Previous logits as a dense prompt (the mask downsamplers accept any resolution)."""
         return torch.sigmoid(logits)
-
-    def _mask_to_logits(self, m: str, mask: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
-        if m == "img":  # stride-4 logits like the decoder's
-            h4, w4 = frame.image.s4.shape[-2:]
-            mask = F.interpolate(mask[None, None], size=(h4, w4), mode="bilinear", align_corners=False)[0, 0]
-        return (mask.to(self.device) - 0.5) * 20.0
 
     def _result(self, out: TrackOutput, b: int, is_prompted: bool) -> FrameResult:
         return FrameResult(logits={m: out.masks[m][b].detach().to("cpu", torch.float16) for m in self.modalities},

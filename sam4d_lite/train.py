@@ -44,7 +44,7 @@ import torch.nn.functional as F
 
 from .checkpoint import atomic_torch_save, config_from_dict, load_checkpoint
 from .memory import MemoryBank
-from .model import SAM4DConfig, SAM4DLite, TrackOutput, build_sam4d
+from .model import SAM4DConfig, SAM4DLite, TrackOutput, build_sam4d, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt
 
 # ---------------------------------------------------------------------------------- prompt simulation
@@ -309,7 +309,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
                     mm = out.masks[m].clone()
                     for o, r in enumerate(rows):
                         if r is not None and r.mask is not None and r.points is None:
-                            mm[o] = mask_prompt_logits(model, m, r.mask, feats)
+                            mm[o] = mask_to_logits(m, r.mask, feats)
                     override[m] = mm
             entries = model.encode_memory(feats, out, is_prompted=True, masks=override or None)
         elif t == second:
@@ -327,13 +327,6 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
             b.add(e)
     logs = {k: v / (n if not k.startswith("depth") else T) for k, v in logs.items()}
     return total / n, logs
-
-
-def mask_prompt_logits(model: SAM4DLite, m: str, mask: torch.Tensor, feats) -> torch.Tensor:
-    if m == "img":
-        h4, w4 = feats.image.s4.shape[-2:]
-        mask = F.interpolate(mask[None, None].float(), size=(h4, w4), mode="bilinear", align_corners=False)[0, 0]
-    return (mask.float() - 0.5) * 20.0
 
 
 # ---------------------------------------------------------------------------------- the loop
