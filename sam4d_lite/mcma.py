@@ -212,8 +212,13 @@ class ModalityBlock(nn.Module):
         h = self.norm_cross_kv(others)
         return x + self.cross_attn(self.norm_cross_q(x) + pos, h + others_pos, h)
 
-    def attend_memory(self, x: Tensor, memory: MemoryTokens | None) -> Tensor:
-        """Eq. 9; objects without memory get ``no_mem_embed`` instead of an attention update."""
+    def attend_memory(self, x: Tensor, pos: Tensor, memory: MemoryTokens | None) -> Tensor:
+        """Eq. 9; objects without memory get ``no_mem_embed`` instead of an attention update.
+
+        The queries carry the current frame's UMPE ``pos`` as the keys carry the moved memory
+        positions Phi(T x): Eq. 8 aligns memory to the current frame so that a token can find
+        what was stored at its own place, which needs its place in the query (SAM2 rotates both
+        queries and keys with RoPE for the same reason)."""
         if memory is None:
             return x + self.no_mem_embed
         has = memory.has_memory()
@@ -222,7 +227,7 @@ class ModalityBlock(nn.Module):
             # All-masked rows would give NaN; let them attend to anything and discard the result.
             mask = mask & has[:, None]
         upd = self.mem_attn(
-            self.norm_mem(x), memory.feats, memory.feats, k_pos=memory.pos, key_padding_mask=mask
+            self.norm_mem(x) + pos, memory.feats, memory.feats, k_pos=memory.pos, key_padding_mask=mask
         )
         return x + torch.where(has[:, None, None], upd, self.no_mem_embed)
 
@@ -335,7 +340,7 @@ class MCMA(nn.Module):
             x = {m: layer[m].self_attend(x[m], pos[m]) for m in mods}  # Eq. 6
             if len(mods) > 1:  # Eq. 7, from F' of all modalities at once
                 x = {m: layer[m].cross_attend(x[m], pos[m], *self._others(m, mods, x, pos)) for m in mods}
-            x = {m: layer[m].attend_memory(x[m], mem[m]) for m in mods}  # Eq. 9
+            x = {m: layer[m].attend_memory(x[m], pos[m], mem[m]) for m in mods}  # Eq. 9
             x = {m: layer[m].feed_forward(x[m]) for m in mods}
         return {m: self.final_norm[m](x[m]).expand(B, -1, -1) for m in mods}
 

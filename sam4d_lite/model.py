@@ -61,6 +61,7 @@ class SAM4DConfig:
     max_prompted: int = 2
     use_ego_motion: bool = True
     prompt_fields: bool = True  # our addition for from-scratch CPU training, see prompt_fields.py
+    carry_masks: bool = True  # our addition: previous masks as the dense prompt when tracking, see mask_carry.py
 
     def __post_init__(self):
         self.modalities = tuple(self.modalities)
@@ -320,6 +321,19 @@ class SAM4DLite(nn.Module):
                         obj_ptr={m: out.obj_ptr[m][b] for m in self.modalities})
             for b in range(B)
         ]
+
+    def carry_prompts(self, prev: FrameFeatures, prev_masks: dict[str, torch.Tensor],
+                      prev_scores: dict[str, torch.Tensor], frame: FrameFeatures) -> list[ObjectPrompt | None]:
+        """Prompts of B tracked objects on ``frame`` from their masks on the previous tracked frame
+        (``mask_carry.py``); a list of None when the config has ``carry_masks`` off."""
+        B = next(iter(prev_masks.values())).shape[0]
+        if not self.config.carry_masks:
+            return [None] * B
+        from .mask_carry import carry_prompts
+
+        return carry_prompts({m: prev_masks[m] for m in self.modalities}, prev_scores, prev.points,
+                             prev.lidar_to_world, frame.points, frame.lidar_to_world,
+                             use_ego_motion=self.config.use_ego_motion)
 
     # ------------------------------------------------------------------------------ helpers
     def upsample_image_logits(self, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:

@@ -301,6 +301,19 @@ class SAM4DPredictor:
                 out[m] = torch.stack(full) if full else torch.zeros(0, N)
         return frame_idx, obj_ids, out
 
+    def _carried(self, state: InferenceState, prev_idx: int, objs: list[ObjectState], frame: FrameFeatures):
+        """The previous tracked frame's masks of ``objs`` carried onto ``frame`` (``mask_carry.py``);
+        None for an object without a result there."""
+        have = [o for o in objs if prev_idx in o.results]
+        prompts = {}
+        if have and 0 <= prev_idx < state.num_frames:
+            prev = self.frame_features(state, prev_idx)
+            res = [o.results[prev_idx] for o in have]
+            masks = {m: torch.stack([r.logits[m].float() for r in res]).to(self.device) for m in self.modalities}
+            scores = {m: torch.tensor([r.object_score[m] for r in res], device=self.device) for m in self.modalities}
+            prompts = dict(zip((o.obj_id for o in have), self.model.carry_prompts(prev, masks, scores, frame)))
+        return [prompts.get(o.obj_id) for o in objs]
+
     @torch.inference_mode()
     def propagate_in_video(self, state: InferenceState, start_frame_idx: int | None = None, reverse: bool = False,
                            max_frame_num_to_track: int | None = None) -> Iterator[tuple[int, list[int], dict]]:
@@ -332,7 +345,8 @@ class SAM4DPredictor:
                 else:
                     obj.results.pop(t, None)
             if todo:
-                out = self.model.track_step(frame, [None] * len(todo), [o.bank.select(t, reverse) for o in todo])
+                prompts = self._carried(state, t - step, todo, frame)
+                out = self.model.track_step(frame, prompts, [o.bank.select(t, reverse) for o in todo])
                 entries = self.model.encode_memory(frame, out, is_prompted=False)
                 for b, (obj, entry) in enumerate(zip(todo, entries)):
                     obj.bank.add(entry)

@@ -285,6 +285,8 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
         for k, v in parts.items():
             logs[k] = logs.get(k, 0.0) + v
 
+    prev = None  # (features, mask logits, object scores) of the previous frame, for the mask carry
+
     for t, cf in enumerate(clip.frames):
         feats = model.encode_frame(cf.input)
         if w.depth and "img" in model.modalities:
@@ -302,27 +304,34 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
                 prompts = [corrective_prompt(model, out, cf, o, prompts[o], rng) for o in range(O)]
                 out = model.track_step(feats, prompts, memories)
                 add(*step_loss(model, out, cf, feats, w))
-            override = {}
-            for m in model.modalities:  # a mask prompt is stored as the memory, as SAM2
+            # A mask prompt is the frame's output and its memory, as SAM2 keeps it.
+            override, scores = {}, dict(out.object_score)
+            for m in model.modalities:
                 rows = [pr.by_modality.get(m) for pr in prompts]
-                if any(r is not None and r.mask is not None and r.points is None for r in rows):
-                    mm = out.masks[m].clone()
-                    for o, r in enumerate(rows):
-                        if r is not None and r.mask is not None and r.points is None:
-                            mm[o] = mask_to_logits(m, r.mask, feats)
-                    override[m] = mm
+                given = [r is not None and r.mask is not None and r.points is None for r in rows]
+                if any(given):
+                    override[m] = torch.stack([mask_to_logits(m, r.mask, feats) if g else out.masks[m][o]
+                                               for o, (r, g) in enumerate(zip(rows, given))])
+                    scores[m] = scores[m].masked_fill(torch.tensor(given), 10.0)
             entries = model.encode_memory(feats, out, is_prompted=True, masks=override or None)
-        elif t == second:
-            out = model.track_step(feats, [None] * O, memories)
+            masks = {**out.masks, **override}
+            prev = (feats, masks, scores)
+            for b, e in zip(banks, entries):
+                b.add(e)
+            continue
+        carried = model.carry_prompts(*prev, feats)
+        if t == second:
+            out = model.track_step(feats, carried, memories)
             add(*step_loss(model, out, cf, feats, w))
             prompts = [corrective_prompt(model, out, cf, o, None, rng) for o in range(O)]
             out = model.track_step(feats, prompts, memories)
             add(*step_loss(model, out, cf, feats, w))
             entries = model.encode_memory(feats, out, is_prompted=True)
         else:
-            out = model.track_step(feats, [None] * O, memories)
+            out = model.track_step(feats, carried, memories)
             add(*step_loss(model, out, cf, feats, w))
             entries = model.encode_memory(feats, out, is_prompted=False)
+        prev = (feats, out.masks, out.object_score)
         for b, e in zip(banks, entries):
             b.add(e)
     logs = {k: v / (n if not k.startswith("depth") else T) for k, v in logs.items()}

@@ -153,3 +153,26 @@ def test_bad_sequences_rejected(seq, predictor):
     bad.frames[1].lidar_to_world = bad.frames[1].lidar_to_world @ np.diag([2.0, 1, 1, 1])
     with pytest.raises(ValueError, match="lidar_to_world"):
         predictor.init_state(bad)
+
+
+@pytest.mark.parametrize("carry", [True, False])
+def test_propagated_frames_get_the_carried_masks(seq, carry, monkeypatch):
+    """With ``carry_masks`` every tracked frame's prompt is the previous frame's result, moved
+    (mask_carry.py); with it off, tracking sees memory alone (the paper's design)."""
+    torch.manual_seed(0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config(carry_masks=carry)))
+    state = pred.init_state(seq)
+    fr = seq.frames[0]
+    inst = fr.point_instance[np.argmax(fr.point_instance > 0)]
+    pred.add_new_mask(state, 0, 1, fr.point_instance == inst, modality="pts")
+    seen = []
+    real = pred.model.track_step
+    monkeypatch.setattr(pred.model, "track_step", lambda f, prompts, mem, **kw: seen.append(prompts) or real(f, prompts, mem, **kw))
+    list(pred.propagate_in_video(state, max_frame_num_to_track=2))
+    assert len(seen) == 2
+    if not carry:
+        assert all(p == [None] for p in seen)
+        return
+    first = seen[0][0].by_modality["pts"].mask  # frame 1 carries frame 0's mask prompt
+    assert first.shape == (len(seq.frames[1].points),) and first.max() > 0.99
+    assert (first > 0.5).sum() > 0.5 * (seq.frames[1].point_instance == inst).sum()
