@@ -5,7 +5,7 @@ VENV    := .venv
 BIN     := $(VENV)/bin
 STAMP   := $(VENV)/.installed
 
-.PHONY: install sysdeps demo test test-fast bench clean help
+.PHONY: install sysdeps browser demo test test-fast bench clean help
 
 help:
 	@echo "make demo      set up (first time) and run the main demo"
@@ -24,6 +24,18 @@ sysdeps:
 		exit 1; \
 	fi
 
+# tests/test_apps.py screenshots the viser and meshcat apps in headless Chromium (Debian's
+# `chromium`); only `make test` needs it, and those checks skip where none can be installed.
+browser:
+	@if command -v chromium >/dev/null 2>&1 || command -v chromium-browser >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then \
+		echo "installing chromium (headless browser for the app tests)"; \
+		{ apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium; } \
+			|| echo "could not install chromium: the browser checks of tests/test_apps.py will skip"; \
+	else \
+		echo "no chromium: the browser checks of tests/test_apps.py will skip (sudo apt-get install -y chromium)"; \
+	fi
+
 $(STAMP): pyproject.toml
 	$(MAKE) sysdeps
 	@command -v $(PY) >/dev/null || { echo "needs $(PY) (set PY=python3.x)"; exit 1; }
@@ -39,7 +51,7 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/sam4d-lite demo
 
-test: $(STAMP)
+test: $(STAMP) browser
 	$(BIN)/python -m pytest tests
 
 bench: $(STAMP)

@@ -1,7 +1,8 @@
 """Named, fixed splits of seeds, so that every experiment in the kit uses the same data.
 
 ``train``/``val``/``test`` use the default preset; ``test-nuscenes`` is a held-out set of the
-``nuscenes-like`` preset for zero-shot generalisation. Seed ranges do not overlap, so no street
+``nuscenes-like`` preset for zero-shot generalisation, and ``train-nuscenes`` the same preset's
+fine-tuning set. Seed ranges do not overlap, so no street
 appears in two splits. Change nothing here without bumping ``SPLITS_VERSION``: published
 numbers refer to these lists.
 """
@@ -12,7 +13,7 @@ from dataclasses import dataclass
 
 from .config import SceneConfig
 
-SPLITS_VERSION = 1
+SPLITS_VERSION = 2  # 2: added train-nuscenes (the existing lists are unchanged)
 
 
 @dataclass(frozen=True)
@@ -35,6 +36,8 @@ SPLITS: dict[str, Split] = {
     "val": Split("val", tuple(range(2000, 2008))),
     "test": Split("test", tuple(range(3000, 3016))),
     "test-nuscenes": Split("test-nuscenes", tuple(range(4000, 4016)), preset="nuscenes-like"),
+    # Fine-tuning data for the generalisation experiment (paper Table 3: zero-shot vs fine-tuned).
+    "train-nuscenes": Split("train-nuscenes", tuple(range(5000, 5016)), preset="nuscenes-like"),
 }
 
 

@@ -61,6 +61,32 @@ def load_checkpoint(path: str | Path) -> dict:
     return ckpt
 
 
+def load_matching(model: torch.nn.Module, state: dict) -> list[str]:
+    """Load every tensor of ``state`` whose name and shape the model shares; returns the names of
+    the model's tensors left as initialised. Starting a variant from another model's weights
+    (a camera-only model from the full one: its LiDAR branch is dropped, and the decoder's
+    per-modality output tokens change count) needs this; a plain resume uses the strict load.
+    A tensor grown along its last dimension keeps the old values in the overlap (a weight of a
+    new prompt-field channel starts as initialised, the others keep their training)."""
+
+    own = model.state_dict()
+    take, partial = {}, []
+    for k, v in state.items():
+        if k not in own:
+            continue
+        if own[k].shape == v.shape:
+            take[k] = v
+        elif own[k].ndim == v.ndim and own[k].ndim and own[k].shape[:-1] == v.shape[:-1]:
+            # Grown along the last dim (a new prompt-field channel appended): copy the overlap.
+            t = own[k].clone()
+            n = min(t.shape[-1], v.shape[-1])
+            t[..., :n] = v[..., :n]
+            take[k] = t
+            partial.append(k)
+    model.load_state_dict(take, strict=False)
+    return sorted(set(own) - set(take)) + [k + " (partly)" for k in partial]
+
+
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> SAM4DLite:
     ckpt = load_checkpoint(path)
     model = SAM4DLite(config_from_dict(ckpt["config"]))

@@ -5,6 +5,9 @@
     sam4d-lite train ...                  = python -m sam4d_lite.train ...
     sam4d-lite evaluate ...               = python -m sam4d_lite.evaluate ...
     sam4d-lite engine ...                 = python -m sam4d_lite.engine ...
+    sam4d-lite annotate DIR               viser app on a sequence folder: click in LiDAR or image,
+                                          propagate, correct, export labels (sam4d_lite.apps)
+    sam4d-lite scene DIR                  meshcat view: street, ego trajectory, boxes, one LiDAR frame
 """
 
 from __future__ import annotations
@@ -121,9 +124,95 @@ def demo(argv: list[str]) -> int:
     return 0
 
 
+def _serve_until_interrupted(stop, banner: list[str], on_line=None) -> int:
+    """Print ``banner`` and keep a server running until Ctrl+C (then ``stop()``); ``on_line(text)``
+    gets each line typed on stdin."""
+    try:
+        for text in banner:  # inside the try: a Ctrl+C right after the address still stops cleanly
+            print(text, flush=True)
+        if on_line is not None:
+            for line in sys.stdin:  # EOF (no terminal) falls through to the plain wait
+                on_line(line.strip())
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        print("stopping")
+    finally:
+        stop()
+    return 0
+
+
+def _loopback_note(host: str) -> str:
+    return "" if host in ("127.0.0.1", "localhost", "::1") else f" (listening on {host}: reachable from other machines)"
+
+
+def annotate(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="sam4d-lite annotate",
+                                description="Click-to-prompt annotation of a sequence folder in the browser (viser).")
+    p.add_argument("dir", metavar="DIR", help="a sequence folder (python -m data_synth generate --out DIR)")
+    p.add_argument("--camera", default="FRONT", help="the camera to prompt and label")
+    p.add_argument("--checkpoint", default=None, help="default: the checkpoint shipped in the package")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: this machine only)")
+    p.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
+    p.add_argument("--out", default=None, help="the export button's default folder (default: DIR_labels)")
+    a = p.parse_args(argv)
+    from .apps import check_sequence_dir
+
+    try:
+        check_sequence_dir(a.dir, "DIR")
+    except ValueError as e:
+        p.error(f"argument {e}")
+    from .apps.annotator import serve_annotator
+
+    try:
+        app = serve_annotator(a.dir, host=a.host, port=a.port, camera=a.camera, checkpoint=a.checkpoint,
+                              device=a.device, export_dir=a.out)
+    except ValueError as e:
+        p.error(str(e))
+    banner = f"sam4d-lite annotate: open {app.url} (Ctrl+C to stop){_loopback_note(a.host)}"
+    return _serve_until_interrupted(app.stop, [banner])
+
+
+def scene(argv: list[str]) -> int:
+    p = argparse.ArgumentParser(prog="sam4d-lite scene",
+                                description="The scene of a sequence folder in meshcat: static geometry, ego "
+                                            "trajectory, 3D boxes and the LiDAR of one frame.")
+    p.add_argument("dir", metavar="DIR", help="a sequence folder")
+    p.add_argument("--frame", type=int, default=0, help="the frame whose LiDAR and boxes are shown")
+    p.add_argument("--static", default="auto", choices=("auto", "mesh", "points", "none"),
+                   help="static geometry: the generator's mesh (auto: when it can be rebuilt) or accumulated LiDAR")
+    p.add_argument("--host", default="127.0.0.1", help="address to bind (default: this machine only)")
+    p.add_argument("--port", type=int, default=7000, help="web server port")
+    a = p.parse_args(argv)
+    from .apps import check_sequence_dir
+
+    try:
+        check_sequence_dir(a.dir, "DIR")
+    except ValueError as e:
+        p.error(f"argument {e}")
+    from .apps.scene_viewer import serve_scene
+
+    try:
+        viewer = serve_scene(a.dir, frame=a.frame, host=a.host, port=a.port, static=a.static)
+    except ValueError as e:
+        p.error(str(e))
+    def on_line(text: str) -> None:
+        if not text:
+            return
+        try:
+            viewer.show_frame(int(text))
+        except ValueError as e:
+            print(e if text.strip("-").isdigit() else f"not a frame number: {text!r}", flush=True)
+
+    banner = [f"sam4d-lite scene: open {viewer.url} (Ctrl+C to stop){_loopback_note(a.host)}",
+              f"type a frame number (0-{viewer.sequence.num_frames - 1}) and Enter to show its LiDAR and boxes"]
+    return _serve_until_interrupted(viewer.stop, banner, on_line)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    commands = {"demo": demo}
+    commands = {"demo": demo, "annotate": annotate, "scene": scene}
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         return 0

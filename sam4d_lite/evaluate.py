@@ -54,6 +54,10 @@ PAPER = {
     ("variant", "lidar-only"): dict(lidar_miou=47.0, lidar_nmp=799),
     ("variant", "sam2-project"): dict(image_miou=68.2, image_jf=79.7, image_nmp=383, lidar_miou=32.0),
     ("variant", "no-ego"): dict(image_miou=69.7, image_jf=80.3, image_nmp=298, lidar_miou=52.2, lidar_nmp=746),
+    ("variant", "zero-shot"): dict(image_miou=58.4, image_jf=65.8, image_nmp=36, lidar_miou=25.9, lidar_nmp=117),
+    ("variant", "fine-tuned"): dict(image_miou=67.5, image_jf=75.4, image_nmp=22, lidar_miou=44.8, lidar_nmp=70),
+    ("variant", "low-res"): dict(image_miou=60.5, image_jf=70.6, image_nmp=291, lidar_miou=48.2, lidar_nmp=985),
+    ("variant", "high-res"): dict(image_miou=69.8, image_jf=80.1, image_nmp=280, lidar_miou=55.7, lidar_nmp=582),
 }
 KEYS = ("image_miou", "image_jf", "image_nmp", "lidar_miou", "lidar_nmp")
 
@@ -72,6 +76,27 @@ class EvalObject:
 def truth(seq, t: int, camera: str, oid: int) -> dict[str, np.ndarray]:
     fr = seq.frames[t]
     return {"img": fr.instance_maps[camera] == oid, "pts": fr.point_instance == oid}
+
+
+def within_lidar_range(seq, point_range):
+    """The sequence as a model's LiDAR branch sees it: points outside ``point_range`` (the model's
+    voxel grid, half-open per axis like ``geometry.voxelize``) removed with their labels.
+
+    The lite model's grid spans +-40 m, the simulated LiDAR reaches farther; a far object's points
+    are invisible to the model (training gives them no LiDAR supervision for the same reason), so
+    by default the LiDAR truth is scored where the model can see (``--lidar-scope model``), and
+    objects are selected by their points in that range. ``--lidar-scope sensor`` scores every point.
+    """
+    from dataclasses import replace
+
+    lo = np.array([r[0] for r in point_range], np.float32)
+    hi = np.array([r[1] for r in point_range], np.float32)
+    frames = []
+    for f in seq.frames:
+        ok = np.all((f.points >= lo) & (f.points < hi), axis=1)
+        frames.append(replace(f, points=f.points[ok], point_instance=f.point_instance[ok],
+                              point_semantic=f.point_semantic[ok]))
+    return replace(seq, frames=frames)
 
 
 def select_objects(seq, camera: str = "FRONT", min_pixels: int = 100, min_points: int = 20,
@@ -412,13 +437,250 @@ def markdown_table(protocol: str, rows: list[dict], variant: str) -> str:
     lines = [f"| {'variant' if protocol == 'variant' else 'prompt'} | image mIoU | image J&F | image NMP | LiDAR mIoU | LiDAR NMP |"
              " paper (mIoU img / J&F / NMP / mIoU LiDAR / NMP) |", "|---|---|---|---|---|---|---|"]
     for r in rows:
-        key = ("variant", r.get("variant", variant)) if protocol == "variant" else ("semi", r["prompt"])
+        key = ("variant", r.get("paper_key", r.get("variant", variant))) if protocol == "variant" else ("semi", r["prompt"])
         p = PAPER.get(key, {})
         name = r.get("variant", variant) if protocol == "variant" else r["prompt"]
         lines.append(f"| {name} | " + " | ".join(_fmt(r[k]) for k in KEYS) + " | "
                      + " / ".join(_fmt(p.get(k)) for k in KEYS) + " |")
     return "\n".join(lines)
 
+
+# ---------------------------------------------------------------------------------- --all
+
+VARIANT_CHECKPOINTS = {  # the ablation models --all looks for next to the shipped checkpoint
+    "camera-only": "variants/camera_only.pt",
+    "lidar-only": "variants/lidar_only.pt",
+    "nuscenes": "variants/nuscenes_finetuned.pt",
+    "low-res": "variants/low_res.pt",
+}
+
+
+def _variant_path(args, key: str) -> Path | None:
+    from .predictor import DEFAULT_CHECKPOINT
+
+    given = getattr(args, "checkpoint_" + key.replace("-", "_"), None)
+    path = Path(given) if given else DEFAULT_CHECKPOINT.parent / VARIANT_CHECKPOINTS[key]
+    return path if path.is_file() else None
+
+
+def run_all(args) -> dict:
+    """Every table of the paper at lite scale (Tables 1-6, Fig. 6) -> one dict of sections.
+
+    Each section: ``title``, ``paper`` (which table), ``rows`` (the JSON rows), ``table``
+    (markdown), and ``note`` where a model was missing or stood in for another.
+    """
+    from tqdm import tqdm
+
+    quiet = args.quiet
+    seqs_raw = load_sequences(args.data, args.split, args.frames, args.max_sequences, progress=not quiet)
+    full = build_predictor(args.checkpoint, "sam4d", args.device)
+
+    def sel(raw):
+        if args.lidar_scope == "model":  # one scope for every model compared: the full model's grid
+            raw = [within_lidar_range(s, full.model.config.point_range) for s in raw]
+        return [(s, select_objects(s, args.camera, args.min_pixels, args.min_points, args.max_objects)) for s in raw]
+
+    seqs = sel(seqs_raw)
+    out = {"checkpoint": str(args.checkpoint or "shipped"), "num_sequences": len(seqs), "lidar_scope": args.lidar_scope,
+           "num_objects": sum(len(o) for _, o in seqs), "frames": args.frames, "sections": {}}
+    sec = out["sections"]
+    bar = tqdm(total=9, desc="evaluate --all", disable=quiet)
+
+    def add(key, title, paper, rows, protocol, note=None):
+        sec[key] = dict(title=title, paper=paper, rows=rows, table=markdown_table(protocol, rows, "sam4d"), note=note)
+        bar.update(1)
+
+    add("cross_modal", "Cross-modal prompting", "Table 1", run_cross_modal(full, seqs, args.camera, progress=False),
+        "cross-modal")
+    semi = run_semi(full, seqs, args.camera, PROMPTS, progress=False)
+    add("semi", "Semi-supervised stream segmentation (first-frame prompts)", "Table 2", semi, "semi")
+    interactive = {}
+    for mode in ("offline", "online"):
+        interactive[mode] = run_interactive(full, seqs, args.camera, mode, max_prompted=args.max_prompted, progress=False)
+        add(mode, f"{mode.capitalize()} interactive stream segmentation", "Fig. 6", interactive[mode], mode)
+    fig = Path(args.results_dir) / "fig6_interactive.png"
+    plot_interactive(interactive, fig)
+    out["figures"] = {"fig6": fig.name}
+
+    mask_row = next(r for r in semi if r["prompt"] == "mask")
+    # Table 4: input modality.
+    rows, notes = [dict(mask_row, variant="sam4d")], []
+    single = {}
+    for v in ("camera-only", "lidar-only"):
+        path = _variant_path(args, v)
+        if path is None:
+            notes.append(f"{v}: no checkpoint (train with --variant {v}, pass --checkpoint-{v})")
+            continue
+        pred = build_predictor(str(path), v, args.device)
+        single[v] = pred
+        r = run_semi(pred, seqs, args.camera, ("mask",), progress=False)[0]
+        rows.append(dict(r, variant=v))
+    proj_pred = single.get("camera-only", full)
+    if proj_pred is full:
+        notes.append("sam2-project: no camera-only model, so the full model's image masks are projected")
+    r = run_semi(proj_pred, seqs, args.camera, ("mask",), progress=False, project=True)[0]
+    rows.insert(0, dict(r, variant="sam2-project", image_nmp=r["image_nmp"], lidar_nmp=None))
+    add("modality", "Input modality (first-frame mask)", "Table 4", rows, "variant", "; ".join(notes) or None)
+
+    # Table 3: generalisation to the nuscenes-like preset.
+    nus = sel(load_sequences(args.data_nuscenes, "test-nuscenes", args.frames, args.max_sequences, progress=False))
+    rows = [dict(run_semi(full, nus, args.camera, ("mask",), progress=False)[0], variant="zero-shot")]
+    path, note = _variant_path(args, "nuscenes"), None
+    if path is not None:
+        rows.append(dict(run_semi(build_predictor(str(path), "sam4d", args.device), nus, args.camera, ("mask",),
+                                  progress=False)[0], variant="fine-tuned"))
+    else:
+        note = "fine-tuned: no checkpoint (train --init the shipped model --split train-nuscenes)"
+    add("generalization", "Generalisation to the nuscenes-like preset (first-frame mask)", "Table 3", rows,
+        "variant", note)
+
+    # Table 5: input resolution.
+    rows = [dict(mask_row, variant=f"{full.model.config.image_size}px / {full.model.config.voxel_size} m",
+                 paper_key="high-res")]
+    path, note = _variant_path(args, "low-res"), None
+    if path is not None:
+        lo = build_predictor(str(path), "sam4d", args.device)
+        rows.insert(0, dict(run_semi(lo, seqs, args.camera, ("mask",), progress=False)[0],
+                            variant=f"{lo.model.config.image_size}px / {lo.model.config.voxel_size} m",
+                            paper_key="low-res"))
+    else:
+        note = "low resolution: no checkpoint (train --image-size 192 --voxel-size 0.35)"
+    add("resolution", "Input resolution (first-frame mask)", "Table 5", rows, "variant", note)
+
+    # Table 6: ego-motion in memory attention; and our additions switched off at test time.
+    no_ego = build_predictor(args.checkpoint, "no-ego", args.device)
+    rows = [dict(run_semi(no_ego, seqs, args.camera, ("mask",), progress=False)[0], variant="no-ego"),
+            dict(mask_row, variant="sam4d")]
+    no_carry = build_predictor(args.checkpoint, "sam4d", args.device)
+    no_carry.model.config.carry_masks = False
+    rows.append(dict(run_semi(no_carry, seqs, args.camera, ("mask",), progress=False)[0], variant="no mask carry"))
+    add("ego_motion", "Ego-motion in memory attention (first-frame mask)", "Table 6", rows, "variant",
+        "'no mask carry' switches off sam4d-lite's mask carry (mask_carry.py) with the same weights, "
+        "leaving the paper's memory-only tracking")
+    bar.close()
+    out["findings"] = findings(out)
+    return out
+
+
+def _row(out, section, variant=None, prompt=None, modality=None):
+    for r in out["sections"].get(section, {}).get("rows", []):
+        if (variant is None or r.get("variant") == variant) and (prompt is None or r.get("prompt") == prompt) \
+                and (modality is None or r.get("prompt_modality") == modality):
+            return r
+    return None
+
+
+def findings(out) -> list[dict]:
+    """The paper's claims and DESIGN.md's targets, each checked against the numbers: claim,
+    ours (text), holds (True / False / None when a model is missing)."""
+    res = []
+
+    def check(claim, ok, ours):
+        res.append(dict(claim=claim, holds=ok, ours=ours))
+
+    def get(r, k):
+        return None if r is None else r.get(k)
+
+    semi_mask = _row(out, "semi", prompt="mask")
+    a, b = get(semi_mask, "image_miou"), get(semi_mask, "lidar_miou")
+    check("target: semi-supervised (first-frame mask) image mIoU >= 80 and LiDAR mIoU >= 70",
+          None if a is None or b is None else (a >= 80 and b >= 70), f"image {_fmt(a)}, LiDAR {_fmt(b)}")
+    c1 = get(_row(out, "cross_modal", prompt="1-click", modality="img"), "lidar_miou")
+    check("target: one image click gives LiDAR mIoU >= 50", None if c1 is None else c1 >= 50, f"LiDAR {_fmt(c1)}")
+    c2 = get(_row(out, "cross_modal", prompt="1-click", modality="pts"), "image_miou")
+    check("target: one LiDAR click gives image mIoU >= 55", None if c2 is None else c2 >= 55, f"image {_fmt(c2)}")
+    semi = out["sections"].get("semi", {}).get("rows", [])
+    if semi:
+        best = max(semi, key=lambda r: (r["image_miou"] or 0) + (r["lidar_miou"] or 0))
+        check("Table 2: a mask prompt is the best first-frame prompt", best["prompt"] == "mask",
+              f"best: {best['prompt']} (image {_fmt(best['image_miou'])}, LiDAR {_fmt(best['lidar_miou'])})")
+    for mode in ("offline", "online"):
+        rows = out["sections"].get(mode, {}).get("rows", [])
+        if len(rows) > 1:
+            first, last = rows[0], rows[-1]
+            gain = (last["image_miou"] or 0) - (first["image_miou"] or 0) + (last["lidar_miou"] or 0) - (first["lidar_miou"] or 0)
+            check(f"Fig. 6: more prompted frames raise mIoU ({mode})", gain > 0,
+                  f"image {_fmt(first['image_miou'])} -> {_fmt(last['image_miou'])}, "
+                  f"LiDAR {_fmt(first['lidar_miou'])} -> {_fmt(last['lidar_miou'])} over {len(rows)} prompted frames")
+    full = _row(out, "modality", variant="sam4d")
+    cam, lid, proj = (_row(out, "modality", variant=v) for v in ("camera-only", "lidar-only", "sam2-project"))
+    def beats(a, b):
+        return None if a is None or b is None else a > b
+
+    check("Table 4: the full model beats camera-only on image mIoU", beats(get(full, "image_miou"), get(cam, "image_miou")),
+          "no camera-only model" if cam is None else f"{_fmt(get(full, 'image_miou'))} vs {_fmt(get(cam, 'image_miou'))}")
+    check("Table 4: the full model beats LiDAR-only on LiDAR mIoU", beats(get(full, "lidar_miou"), get(lid, "lidar_miou")),
+          "no LiDAR-only model" if lid is None else f"{_fmt(get(full, 'lidar_miou'))} vs {_fmt(get(lid, 'lidar_miou'))}")
+    if proj is not None and get(full, "lidar_miou") is not None and get(proj, "lidar_miou") is not None:
+        d = get(full, "lidar_miou") - get(proj, "lidar_miou")
+        check("Table 4: the full model beats SAM2+Project on LiDAR mIoU by >= 15 points", d >= 15,
+              f"{_fmt(get(full, 'lidar_miou'))} vs {_fmt(get(proj, 'lidar_miou'))} ({d:+.1f})")
+    zs, ft = _row(out, "generalization", variant="zero-shot"), _row(out, "generalization", variant="fine-tuned")
+    check("Table 3: fine-tuning on the new domain beats zero-shot",
+          None if ft is None else (get(ft, "image_miou") or 0) + (get(ft, "lidar_miou") or 0)
+          > (get(zs, "image_miou") or 0) + (get(zs, "lidar_miou") or 0),
+          "no fine-tuned model" if ft is None else
+          f"zero-shot {_fmt(get(zs, 'image_miou'))} / {_fmt(get(zs, 'lidar_miou'))}, "
+          f"fine-tuned {_fmt(get(ft, 'image_miou'))} / {_fmt(get(ft, 'lidar_miou'))} (image / LiDAR mIoU)")
+    res_rows = out["sections"].get("resolution", {}).get("rows", [])
+    if len(res_rows) > 1:
+        lo, hi = res_rows[0], res_rows[-1]
+        check("Table 5: the higher input resolution is better",
+              (hi["image_miou"] or 0) + (hi["lidar_miou"] or 0) > (lo["image_miou"] or 0) + (lo["lidar_miou"] or 0),
+              f"{lo['variant']}: {_fmt(lo['image_miou'])} / {_fmt(lo['lidar_miou'])}, "
+              f"{hi['variant']}: {_fmt(hi['image_miou'])} / {_fmt(hi['lidar_miou'])}")
+    ne, eg = _row(out, "ego_motion", variant="no-ego"), _row(out, "ego_motion", variant="sam4d")
+    if ne is not None and eg is not None and ne["lidar_nmp"] is not None:
+        cut = 1 - eg["lidar_nmp"] / max(ne["lidar_nmp"], 1)
+        check("Table 6: ego-motion cuts LiDAR NMP by >= 15%", cut >= 0.15,
+              f"NMP {ne['lidar_nmp']} -> {eg['lidar_nmp']} ({100 * cut:.0f}% fewer); "
+              f"LiDAR mIoU {_fmt(ne['lidar_miou'])} -> {_fmt(eg['lidar_miou'])}")
+    return res
+
+
+def write_results_md(out: dict, path: str | Path) -> Path:
+    """``docs/RESULTS.md`` from ``run_all``'s output: every table, the figure, the findings."""
+    path = Path(path)
+    mark = {True: "holds", False: "does not hold", None: "not measured"}
+    L = ["# Results: the paper's tables at lite scale", "",
+         "Generated by `python -m sam4d_lite.evaluate --all` (do not edit by hand) from the checkpoint "
+         f"`{out['checkpoint']}`, on {out['num_objects']} objects in {out['num_sequences']} sequences of "
+         f"{out['frames']} frames (test split; Table 3 on the test-nuscenes split). LiDAR is scored "
+         + ("inside the model's voxel grid (+-40 m; `--lidar-scope sensor` scores every point). "
+            if out.get("lidar_scope") == "model" else "on every point of the sensor. ")
+         + "The paper's figures are on "
+         "Waymo-4DSeg with a model 100x larger trained for 44k steps on GPUs; ours are a 2-core-CPU model on "
+         "synthetic streets, so compare directions and gaps, not absolute numbers.", "",
+         "## What holds and what does not", "", "| claim | ours | |", "|---|---|---|"]
+    for f in out["findings"]:
+        L.append(f"| {f['claim']} | {f['ours']} | **{mark[f['holds']]}** |")
+    for s in out["sections"].values():
+        L += ["", f"## {s['paper']}: {s['title']}", "", s["table"]]
+        if s.get("note"):
+            L += ["", f"*{s['note']}*"]
+        if s["paper"] == "Fig. 6" and s["title"].startswith("Online"):
+            L += ["", f"![Fig. 6]({out['figures']['fig6']})"]
+    L += ["", "## Reading", "", out.get("reading", "").strip() or "-", ""]
+    tmp = path.with_suffix(".md.tmp")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp.write_text("\n".join(L))
+    tmp.replace(path)
+    return path
+
+
+READING = """\
+Where this lite model and the paper agree and differ is listed above, claim by claim, from the
+numbers of this run. Two things to keep in mind when reading them. First, the lite model is
+trained from scratch in well under an hour of 2-core CPU, where SAM4D starts from SAM2's
+pretrained weights; to make that possible sam4d-lite adds two things the paper does not have,
+both switchable: prompt fields (clicks and boxes rasterised into both modalities,
+`prompt_fields.py`) and the mask carry (the previous frame's masks, moved by the ego-motion, as
+the dense prompt of a tracked frame, `mask_carry.py`). The 'no mask carry' row of Table 6 shows
+how much of the tracking rests on the carry with these weights. Second, the synthetic streets are
+cleaner than Waymo (exact calibration, no motion blur or rolling shutter, true labels instead of
+pseudo-labels), which favours the LiDAR branch and cross-modal transfer; and the object count is
+small, so a difference of a few points between rows is within the noise of this run.
+"""
 
 # ---------------------------------------------------------------------------------- CLI
 
@@ -436,13 +698,13 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
             raise ValueError(f"--data {data}: no sequence folders (with meta.json) found")
         dirs = dirs[:max_sequences] if max_sequences else dirs
         return [load_sequence(d) for d in dirs]
-    from data_synth.splits import split_seeds
+    from data_synth.splits import get_split
 
-    seeds = split_seeds(split or "test")[: max_sequences or 8]
+    sp = get_split(split or "test")
     from tqdm import tqdm
 
-    return [generate_sequence(SceneConfig(seed=s, num_frames=frames))
-            for s in tqdm(seeds, desc=f"generating {split or 'test'} split", disable=not progress)]
+    return [generate_sequence(SceneConfig.from_preset(sp.preset, seed=s, num_frames=frames))
+            for s in tqdm(sp.seeds[: max_sequences or 8], desc=f"generating {sp.name} split", disable=not progress)]
 
 
 def build_predictor(checkpoint: str | None, variant: str, device: str):
@@ -462,9 +724,11 @@ def build_predictor(checkpoint: str | None, variant: str, device: str):
 def evaluate(args) -> dict:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     seqs_raw = load_sequences(args.data, args.split, args.frames, args.max_sequences, progress=not args.quiet)
+    predictor = build_predictor(args.checkpoint, args.variant, args.device)
+    if args.lidar_scope == "model":
+        seqs_raw = [within_lidar_range(s, predictor.model.config.point_range) for s in seqs_raw]
     seqs = [(s, select_objects(s, args.camera, args.min_pixels, args.min_points, args.max_objects)) for s in seqs_raw]
     n_obj = sum(len(o) for _, o in seqs)
-    predictor = build_predictor(args.checkpoint, args.variant, args.device)
     if args.variant in ("camera-only",) and predictor.modalities != ("img",):
         raise ValueError("--variant camera-only needs a camera-only checkpoint (train with --variant camera-only)")
     if args.variant in ("lidar-only",) and predictor.modalities != ("pts",):
@@ -501,11 +765,33 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-pixels", type=int, default=100)
     p.add_argument("--min-points", type=int, default=20)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--lidar-scope", choices=("model", "sensor"), default="model",
+                   help="score LiDAR points inside the model's voxel grid (default) or every point of the sensor")
     p.add_argument("--max-prompted", type=int, default=4, help="offline/online: prompted frames budget")
     p.add_argument("--plot", help="offline/online: write Fig. 6 as this PNG")
     p.add_argument("--json", help="write every figure here")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--all", action="store_true",
+                   help="run every table (1-6, Fig. 6) and write RESULTS.md, results.json and the figure to --results-dir")
+    p.add_argument("--results-dir", default="docs", help="--all: where RESULTS.md and its figure go")
+    p.add_argument("--data-nuscenes", default=None,
+                   help="--all, Table 3: sequences of the new domain (default: generate the test-nuscenes split)")
+    for v in VARIANT_CHECKPOINTS:
+        p.add_argument(f"--checkpoint-{v}", default=None,
+                       help=f"--all: the {v} model (default: checkpoints/{VARIANT_CHECKPOINTS[v]} if present)")
     a = p.parse_args(argv)
+    if a.all:
+        res = run_all(a)
+        res["reading"] = READING
+        for s in res["sections"].values():
+            print(f"\n{s['paper']}: {s['title']}\n\n{s['table']}")
+        print("\n" + "\n".join(f"- {f['claim']}: {f['ours']} -> {f['holds']}" for f in res["findings"]))
+        md = write_results_md(res, Path(a.results_dir) / "RESULTS.md")
+        js = Path(a.json) if a.json else Path(a.results_dir) / "results.json"
+        js.parent.mkdir(parents=True, exist_ok=True)
+        js.write_text(json.dumps(res, indent=2))
+        print(f"\nwrote {md} and {js}")
+        return 0
     res = evaluate(a)
     print(f"\n{a.protocol} — variant {a.variant}, {res['num_objects']} objects in {res['num_sequences']} sequences\n")
     print(markdown_table(a.protocol, res["rows"], a.variant))

@@ -7,8 +7,10 @@ tracking ability from SAM2's pretrained weights; learning to retrieve an object 
 attention over memory tokens from scratch takes far more steps than a 2-core CPU budget gives
 (our from-scratch clip runs tracked nothing after several hundred steps). Video segmentation
 models trained from static images solve this the way MaskTrack (Perazzi et al., CVPR 2017) did:
-the previous frame's mask is an extra input that the network refines. Here it enters through the
-existing dense mask prompt (the one SAM uses for iterative refinement), so no new weights:
+the previous frame's mask is an extra input that the network refines. Here it enters as a mask
+prompt: through the dense mask embedding SAM uses for iterative refinement, and at full
+resolution through the mask channel of the prompt fields (``prompt_fields.py``; most objects are
+smaller than one stride-16 token, so the dense embedding alone loses them):
 
 - LiDAR: each previous point keeps its mask probability; the points are moved into the current
   frame by T_{t<-t'} (the same ego-motion as Eq. 8, so the carry is "motion-aware" in the

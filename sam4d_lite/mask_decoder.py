@@ -212,7 +212,7 @@ class MaskDecoder(nn.Module):
         # learned gain per field channel on the logits (a click starts out meaning "here"), and a
         # prototype term, the similarity of each pixel/point embedding to the mean embedding under
         # the positive fields (a click starts out meaning "things that look like this").
-        self.field_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor([3.0, -3.0, 1.0])) for m in self.modalities})
+        self.field_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor([3.0, -3.0, 1.0, 6.0])) for m in self.modalities})
         self.proto_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor(4.0)) for m in self.modalities})
         self.score_head = nn.ModuleDict({m: MLP(d_model, d_model, 1) for m in self.modalities})
 
@@ -220,7 +220,7 @@ class MaskDecoder(nn.Module):
         """(B, L) logit priors from the prompt fields: gains on the fields plus the gained cosine
         similarity to the prototype under the positive (and box) fields; 0 where there is none."""
         prior = fields @ self.field_gain[m]
-        w = fields[..., 0] + 0.5 * fields[..., 2]  # (B, L)
+        w = fields[..., 0] + 0.5 * fields[..., 2] + fields[..., 3]  # (B, L): positive clicks, boxes, masks
         has = w.sum(1) > 1e-3
         centred = emb - emb.mean(1, keepdim=True)
         unit = centred / centred.norm(dim=-1, keepdim=True).clamp(min=1e-6)

@@ -16,7 +16,13 @@ geometry in the shared 3D space that UMPE is about:
 - a box (image corners, or LiDAR BEV corners): 1 inside and 0 outside, carried across the same way
   (a BEV box's points, projected, span the image rectangle).
 
-Channels: positive clicks, negative clicks, boxes (max over prompts of each kind). The decoder
+- a mask (a user's mask prompt, the previous logits of a correction, or the carried mask of a
+  tracked frame, ``mask_carry.py``): its probabilities on its own modality at full resolution
+  (the stride-16 dense prompt embedding alone cannot hold an object smaller than a token, which
+  most of a street's objects are at 256x256); an image mask reaches the LiDAR points through
+  their projection, a LiDAR mask the image cells its points project into.
+
+Channels: positive clicks, negative clicks, boxes, masks (max over prompts of each kind). The decoder
 adds a learned projection of the fields to its per-pixel / per-point embeddings and, pooled, to
 the stride-16 tokens. ``SAM4DConfig(prompt_fields=False)`` gives the paper's design exactly.
 """
@@ -34,7 +40,8 @@ from .sparse import pool_to_voxels
 if TYPE_CHECKING:  # pragma: no cover
     from .model import FrameFeatures
 
-NUM_FIELDS = 3  # positive clicks, negative clicks, boxes
+NUM_FIELDS = 4  # positive clicks, negative clicks, boxes, masks
+MASK = 3
 SIGMA_PX = 8.0  # image-plane click radius, model pixels
 SIGMA_M = 1.0  # 3D click radius, metres
 
@@ -101,6 +108,8 @@ def object_fields(prompt: ObjectPrompt | None, frame: "FrameFeatures", modalitie
                         if float(z[0]) > 0.1:
                             g = _gauss(((grid - uv.float()) ** 2).sum(1), SIGMA_PX)
                             out["img"][:, ch] = torch.maximum(out["img"][:, ch], g)
+        if mp.mask is not None:
+            _mask_fields(out, m, mp.mask.to(dev).float(), frame, has_img, has_pts, cross)
         if mp.box is not None:
             box = mp.box.to(dev).float()
             lo, hi = box.min(0).values, box.max(0).values
@@ -120,6 +129,40 @@ def object_fields(prompt: ObjectPrompt | None, frame: "FrameFeatures", modalitie
                     rect = ((grid >= sel.min(0).values) & (grid <= sel.max(0).values)).all(1).float()
                     out["img"][:, 2] = torch.maximum(out["img"][:, 2], rect)
     return out
+
+
+def _mask_fields(out: dict, m: str, mask: torch.Tensor, frame: "FrameFeatures", has_img: bool, has_pts: bool,
+                 cross: bool) -> None:
+    """A mask prompt of modality m into the MASK channel of every modality present (in place)."""
+    if has_img:
+        h4, w4 = frame.image.s4.shape[-2:]
+    if m == "img":
+        if mask.shape != (h4, w4):  # any resolution (model image, camera, stride 4) -> stride-4 cells
+            mode = "area" if mask.shape[0] > h4 else "bilinear"
+            mask = torch.nn.functional.interpolate(mask[None, None], size=(h4, w4), mode=mode)[0, 0]
+        if has_img:
+            out["img"][:, MASK] = torch.maximum(out["img"][:, MASK], mask.reshape(-1))
+        if cross:
+            puv, front = _points_uv(frame)
+            S = frame.camera.image_size
+            cu = (puv[:, 0] * w4 / S).long()
+            cv = (puv[:, 1] * h4 / S).long()
+            ok = front & (cu >= 0) & (cu < w4) & (cv >= 0) & (cv < h4)
+            f = torch.zeros(frame.num_points, device=mask.device)
+            f[ok] = mask[cv[ok], cu[ok]]
+            out["pts"][:, MASK] = torch.maximum(out["pts"][:, MASK], f)
+    else:
+        if has_pts:
+            out["pts"][:, MASK] = torch.maximum(out["pts"][:, MASK], mask)
+        if cross:
+            puv, front = _points_uv(frame)
+            S = frame.camera.image_size
+            cu = (puv[:, 0] * w4 / S).long()
+            cv = (puv[:, 1] * h4 / S).long()
+            ok = front & (cu >= 0) & (cu < w4) & (cv >= 0) & (cv < h4)
+            cells = torch.zeros(h4 * w4, device=mask.device)
+            cells = cells.scatter_reduce(0, cv[ok] * w4 + cu[ok], mask[ok], "amax")
+            out["img"][:, MASK] = torch.maximum(out["img"][:, MASK], cells)
 
 
 def prompt_fields(prompts: list[ObjectPrompt | None], frame: "FrameFeatures", modalities) -> dict[str, torch.Tensor]:

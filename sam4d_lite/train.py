@@ -35,14 +35,14 @@ import math
 import os
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .checkpoint import atomic_torch_save, config_from_dict, load_checkpoint
+from .checkpoint import atomic_torch_save, config_from_dict, load_checkpoint, load_matching
 from .memory import MemoryBank
 from .model import SAM4DConfig, SAM4DLite, TrackOutput, build_sam4d, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt
@@ -359,7 +359,9 @@ class TrainConfig:
     num_sequences: int = 24
     frames_per_sequence: int = 40
     variant: str = "sam4d"
+    split: str = "train"  # generated when --data is not given; "train-nuscenes" for Table 3's fine-tuning
     image_size: int = 256
+    voxel_size: float = 0.0  # 0: the model config's (the resolution ablation, Table 5, sets both)
     min_pixels: int = 100
     min_points: int = 20
     sim: SimConfig = field(default_factory=SimConfig)
@@ -399,16 +401,18 @@ def prepare_sequences(data: str | None, cache: Path, tc: TrainConfig, labels: st
     if labels != "truth":
         raise ValueError("--labels pseudo needs a folder: --labels pseudo DIR")
     from data_synth import SceneConfig, generate_sequence, save_sequence
-    from data_synth.splits import split_seeds
+    from data_synth.splits import get_split
 
-    seeds = split_seeds("train")[: tc.num_sequences]
+    sp = get_split(tc.split)
     out = []
     from tqdm import tqdm
 
-    for s in tqdm(seeds, desc="generating train split", disable=_dist_info()[0] != 0):
-        d = cache / f"seed_{s:05d}_{tc.frames_per_sequence}f"
+    tag = "" if sp.preset == "default" else f"_{sp.preset}"
+    for s in tqdm(sp.seeds[: tc.num_sequences], desc=f"generating {sp.name} split", disable=_dist_info()[0] != 0):
+        d = cache / f"seed_{s:05d}_{tc.frames_per_sequence}f{tag}"
         if not (d / "meta.json").is_file():
-            save_sequence(generate_sequence(SceneConfig(seed=s, num_frames=tc.frames_per_sequence)), d)
+            cfg = SceneConfig.from_preset(sp.preset, seed=s, num_frames=tc.frames_per_sequence)
+            save_sequence(generate_sequence(cfg), d)
         out.append(d)
     return out
 
@@ -443,10 +447,15 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     init_state = None
     if init is not None and state is None:
         init_state = load_checkpoint(init)
-        cfg = config_from_dict(init_state["config"])
+        cfg = replace(config_from_dict(init_state["config"]), image_size=tc.image_size)
+    if state is None and tc.voxel_size:
+        cfg = replace(cfg, voxel_size=tc.voxel_size)
     model = build_sam4d(cfg, variant=tc.variant).to(device)
     if init_state is not None:
-        model.load_state_dict(init_state["model"])
+        fresh = load_matching(model, init_state["model"])
+        if fresh and rank == 0:
+            print(f"--init {init}: {len(fresh)} tensors not in the checkpoint (or reshaped) start fresh: "
+                  f"{', '.join(fresh[:6])}{' ...' if len(fresh) > 6 else ''}")
     if world > 1:  # every rank starts from rank 0's weights
         for p in model.parameters():
             dist.broadcast(p.data, src=0)
@@ -507,8 +516,9 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         dt, t_last = now - t_last, now
         train_seconds += dt
         if rank == 0:
-            row = {"step": step + 1, "lr": lr_used, "loss": float(loss), "sec_per_step": dt, **logs}
-            bar.set_postfix(loss=f"{float(loss):.3f}", img=f"{logs.get('img_iou', 0):.2f}",
+            loss_v = float(loss.detach())
+            row = {"step": step + 1, "lr": lr_used, "loss": loss_v, "sec_per_step": dt, **logs}
+            bar.set_postfix(loss=f"{loss_v:.3f}", img=f"{logs.get('img_iou', 0):.2f}",
                             pts=f"{logs.get('pts_iou', 0):.2f}", s_it=f"{dt:.2f}")
             with open(csv_path, "a", newline="") as f:
                 csv.writer(f).writerow([row.get(c, "") for c in log_cols])
@@ -602,6 +612,7 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--init", help="start from this checkpoint's weights (a second stage, a fine-tuning)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--variant", default="sam4d", choices=["sam4d", "camera-only", "lidar-only", "no-ego"])
+    p.add_argument("--split", default="train", help="split generated when --data is not given (train, train-nuscenes)")
     p.add_argument("--image-size", type=int, default=256, help="model input resolution (the ablation's second one: 128)")
     p.add_argument("--config", choices=["lite", "base"], default="lite")
     p.add_argument("--tiny", action="store_true", help="a very small model (tests, smoke runs)")
@@ -618,7 +629,7 @@ def main(argv: list[str] | None = None) -> None:
         p.error("--labels takes 'truth' or 'pseudo DIR'")
     tc = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)
                         if f.type in ("int", "float", int, float) and f.name != "image_size"},
-                     variant=a.variant, image_size=a.image_size)
+                     variant=a.variant, image_size=a.image_size, split=a.split)
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)

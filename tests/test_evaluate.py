@@ -84,3 +84,32 @@ def test_clicks_are_deterministic_and_inside():
     pred[5:25, 15:20] = False
     pts, lab = E.corrective_click(None, 0, "img", gt, pred)
     assert lab[0] == 1 and gt[int(pts[0, 1]), int(pts[0, 0])] and not pred[int(pts[0, 1]), int(pts[0, 0])]
+
+
+def test_all_writes_every_table_and_the_findings(setup, tmp_path):
+    """--all with every ablation model given (tiny, untrained): each paper table gets a section,
+    RESULTS.md lists them with the figure, and every finding is checked (True/False), none left
+    unmeasured."""
+    root, _ = setup
+    ckpts = {}
+    for name, kw in {"camera-only": dict(modalities=("img",)), "lidar-only": dict(modalities=("pts",)),
+                     "nuscenes": {}, "low-res": dict(image_size=48)}.items():
+        torch.manual_seed(1)
+        ckpts[name] = tmp_path / f"{name}.pt"
+        save_model(ckpts[name], SAM4DLite(tiny_config(**kw)))
+    args = ["--all", "--data", str(root / "data"), "--data-nuscenes", str(root / "data"), "--checkpoint",
+            str(root / "tiny.pt"), "--max-objects", "2", "--min-pixels", "20", "--min-points", "5",
+            "--max-prompted", "2", "--results-dir", str(tmp_path / "docs"), "--quiet"]
+    for name, path in ckpts.items():
+        args += [f"--checkpoint-{name}", str(path)]
+    assert E.main(args) == 0
+    md = (tmp_path / "docs" / "RESULTS.md").read_text()
+    for table in ("Table 1", "Table 2", "Table 3", "Table 4", "Table 5", "Table 6", "Fig. 6"):
+        assert f"## {table}" in md
+    assert (tmp_path / "docs" / "fig6_interactive.png").stat().st_size > 1000
+    res = json.loads((tmp_path / "docs" / "results.json").read_text())
+    variants = {r["variant"] for r in res["sections"]["modality"]["rows"]}
+    assert variants == {"sam4d", "camera-only", "lidar-only", "sam2-project"}
+    assert len(res["sections"]["generalization"]["rows"]) == 2 and len(res["sections"]["resolution"]["rows"]) == 2
+    assert all(f["holds"] in (True, False) for f in res["findings"]), res["findings"]
+    assert len(res["findings"]) >= 10
