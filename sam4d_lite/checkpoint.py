@@ -43,9 +43,13 @@ def config_from_dict(d: dict) -> SAM4DConfig:
     return SAM4DConfig(**d)
 
 
-def save_model(path: str | Path, model: SAM4DLite, **extra) -> None:
-    """Weights-only checkpoint (what ships in the package), with optional metadata."""
+def save_model(path: str | Path, model: SAM4DLite, *, half: bool = False, **extra) -> None:
+    """Weights-only checkpoint (what ships in the package), with optional metadata. ``half``
+    stores floating-point tensors as float16 (half the size; loading casts them back to the
+    model's float32), which is how the ablation models ship next to the main one."""
     state = {k: v.detach().cpu() for k, v in model.state_dict().items()}
+    if half:
+        state = {k: v.half() if v.is_floating_point() else v for k, v in state.items()}
     atomic_torch_save({"config": model.config.to_dict(), "model": state, **extra}, path)
 
 

@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -127,6 +128,15 @@ def demo(argv: list[str]) -> int:
 def _serve_until_interrupted(stop, banner: list[str], on_line=None) -> int:
     """Print ``banner`` and keep a server running until Ctrl+C (then ``stop()``); ``on_line(text)``
     gets each line typed on stdin."""
+    import signal
+
+    def interrupt(signum, frame):
+        raise KeyboardInterrupt
+
+    # Ctrl+C and SIGTERM both stop the server, even where the parent ignored SIGINT (a process
+    # started in the background inherits SIG_IGN, and Python then installs no handler of its own).
+    signal.signal(signal.SIGINT, interrupt)
+    signal.signal(signal.SIGTERM, interrupt)
     try:
         for text in banner:  # inside the try: a Ctrl+C right after the address still stops cleanly
             print(text, flush=True)
@@ -207,7 +217,12 @@ def scene(argv: list[str]) -> int:
 
     banner = [f"sam4d-lite scene: open {viewer.url} (Ctrl+C to stop){_loopback_note(a.host)}",
               f"type a frame number (0-{viewer.sequence.num_frames - 1}) and Enter to show its LiDAR and boxes"]
-    return _serve_until_interrupted(viewer.stop, banner, on_line)
+    rc = _serve_until_interrupted(viewer.stop, banner, on_line)
+    # pyzmq terminates its global context at interpreter exit and waits there for every socket,
+    # including the bridge thread's if a Ctrl+C cut a request short: leave without that wait.
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(rc)
 
 
 def main(argv: list[str] | None = None) -> int:

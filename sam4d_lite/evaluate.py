@@ -555,7 +555,8 @@ def run_all(args) -> dict:
     no_carry.model.config.carry_masks = False
     rows.append(dict(run_semi(no_carry, seqs, args.camera, ("mask",), progress=False)[0], variant="no mask carry"))
     add("ego_motion", "Ego-motion in memory attention (first-frame mask)", "Table 6", rows, "variant",
-        "'no mask carry' switches off sam4d-lite's mask carry (mask_carry.py) with the same weights, "
+        "same weights in every row. 'no-ego' leaves memory positions (Eq. 8) and the carried LiDAR masks "
+        "where they were recorded; 'no mask carry' switches off sam4d-lite's mask carry (mask_carry.py), "
         "leaving the paper's memory-only tracking")
     bar.close()
     out["findings"] = findings(out)
@@ -670,16 +671,29 @@ def write_results_md(out: dict, path: str | Path) -> Path:
 
 READING = """\
 Where this lite model and the paper agree and differ is listed above, claim by claim, from the
-numbers of this run. Two things to keep in mind when reading them. First, the lite model is
-trained from scratch in well under an hour of 2-core CPU, where SAM4D starts from SAM2's
-pretrained weights; to make that possible sam4d-lite adds two things the paper does not have,
-both switchable: prompt fields (clicks and boxes rasterised into both modalities,
-`prompt_fields.py`) and the mask carry (the previous frame's masks, moved by the ego-motion, as
-the dense prompt of a tracked frame, `mask_carry.py`). The 'no mask carry' row of Table 6 shows
-how much of the tracking rests on the carry with these weights. Second, the synthetic streets are
-cleaner than Waymo (exact calibration, no motion blur or rolling shutter, true labels instead of
-pseudo-labels), which favours the LiDAR branch and cross-modal transfer; and the object count is
-small, so a difference of a few points between rows is within the noise of this run.
+numbers of this run. What to keep in mind when reading them:
+
+- The lite model is trained from scratch in well under an hour of 2-core CPU, where SAM4D starts
+  from SAM2's pretrained weights. To make that possible sam4d-lite adds two things the paper does
+  not have, both switchable: prompt fields (clicks, boxes and masks rasterised into both modalities,
+  `prompt_fields.py`) and the mask carry (the previous frame's masks, moved by the ego-motion, as
+  the mask prompt of a tracked frame, `mask_carry.py`). The 'no mask carry' row of Table 6 shows
+  that with these weights the tracking rests on the carry: memory attention alone does not track.
+  For the same reason the 'no-ego' row measures mostly the carry without ego-motion (LiDAR masks
+  left where they were recorded), not Eq. 8 alone.
+- The ablation models (camera-only, LiDAR-only, fine-tuned, low resolution) are not trained from
+  scratch as the paper's are: each starts from the full model's weights (`train --init`) and trains
+  for 80-100 more steps in its own setting. They have seen more steps than the full model, which
+  favours them (the low-resolution row beats the full one on image mIoU for this reason, and the
+  LiDAR-only model's extra LiDAR steps put it ahead on LiDAR).
+- Online interactive segmentation gets worse with more prompted frames here, the opposite of
+  Fig. 6, while offline improves: a correction prompted mid-propagation (three clicks on a frame
+  under 0.75 IoU, with the drifting mask as the dense prompt) tends to give a worse start for the
+  frames after it than the carried mask did. An open question for the next round.
+- The synthetic streets are cleaner than Waymo (exact calibration, no motion blur or rolling
+  shutter, true labels instead of pseudo-labels), which favours the LiDAR branch and cross-modal
+  box prompts; and the object count is small (18), so a few points between rows is within the
+  noise of this run.
 """
 
 # ---------------------------------------------------------------------------------- CLI

@@ -443,7 +443,7 @@ def test_scene_command_binds_localhost_and_prints_the_address(seq_dir):
     finally:
         proc.send_signal(signal.SIGINT)
         try:
-            proc.wait(15)
+            proc.wait(60)
         except subprocess.TimeoutExpired:
             proc.kill()
             proc.wait()

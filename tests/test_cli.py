@@ -10,7 +10,8 @@ from sam4d_lite.predictor import DEFAULT_CHECKPOINT
 
 def test_shipped_checkpoint_is_small_and_loads():
     assert DEFAULT_CHECKPOINT.is_file(), "the package ships a trained checkpoint"
-    assert DEFAULT_CHECKPOINT.stat().st_size < 20 * 2**20
+    shipped = sum(f.stat().st_size for f in DEFAULT_CHECKPOINT.parent.rglob("*.pt"))
+    assert shipped < 20 * 2**20, "all shipped checkpoints together stay under 20 MiB"
     from sam4d_lite.predictor import SAM4DPredictor
 
     p = SAM4DPredictor.from_checkpoint()

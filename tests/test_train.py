@@ -135,3 +135,30 @@ def test_ddp_two_gloo_ranks_hold_the_same_weights(seq_dir, tmp_path):
         torch.testing.assert_close(a[k], b[k], msg=f"{k} differs between ranks")
         moved |= not torch.allclose(a[k], init[k])
     assert moved, "the weights were trained"
+
+
+def test_half_checkpoint_and_variant_init_from_the_full_model(tmp_path):
+    """Ablation models ship as float16 and load back as float32; a camera-only model started from
+    the full one takes every shared tensor as is and reports the rest as fresh."""
+    from sam4d_lite.checkpoint import load_matching, load_model, save_model
+    from sam4d_lite.model import SAM4DLite, build_sam4d
+
+    torch.manual_seed(0)
+    full = SAM4DLite(T.tiny_config())
+    save_model(tmp_path / "h.pt", full, half=True)
+    back = load_model(tmp_path / "h.pt")
+    for (k, a), b in zip(full.state_dict().items(), back.state_dict().values()):
+        assert b.dtype == a.dtype and torch.allclose(a, b, atol=1e-2, rtol=1e-2), k
+    cam = build_sam4d(T.tiny_config(), variant="camera-only")
+    fresh = load_matching(cam, full.state_dict())
+    assert "mask_decoder.output_tokens" in fresh  # one object-score token fewer
+    assert not any("lidar" in k for k in cam.state_dict())
+    shared = [k for k in cam.state_dict() if k.startswith("image_encoder.")]
+    assert shared and all(torch.equal(cam.state_dict()[k], full.state_dict()[k]) for k in shared)
+    # a tensor grown along its last dim (a new prompt-field channel) keeps the old values
+    old = {k: v[..., :-1].clone() if k.endswith("field_gain.img") else v for k, v in full.state_dict().items()}
+    again = SAM4DLite(T.tiny_config())
+    fresh = load_matching(again, old)
+    assert fresh == ["mask_decoder.field_gain.img (partly)"]
+    g = again.state_dict()["mask_decoder.field_gain.img"]
+    assert torch.equal(g[:-1], old["mask_decoder.field_gain.img"]) and g[-1] == 6.0
