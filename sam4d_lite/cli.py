@@ -156,6 +156,20 @@ def _loopback_note(host: str) -> str:
     return "" if host in ("127.0.0.1", "localhost", "::1") else f" (listening on {host}: reachable from other machines)"
 
 
+def _start_server(parser: argparse.ArgumentParser, seq_dir: str, start):
+    """Check DIR, then ``start()`` the app; bad input exits with the parser's usage error (code 2)."""
+    from .apps import check_sequence_dir
+
+    try:
+        check_sequence_dir(seq_dir, "DIR")
+    except ValueError as e:
+        parser.error(f"argument {e}")
+    try:
+        return start()
+    except ValueError as e:
+        parser.error(str(e))
+
+
 def annotate(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="sam4d-lite annotate",
                                 description="Click-to-prompt annotation of a sequence folder in the browser (viser).")
@@ -167,19 +181,10 @@ def annotate(argv: list[str]) -> int:
     p.add_argument("--port", type=int, default=8080, help="port (the next free one if taken)")
     p.add_argument("--out", default=None, help="the export button's default folder (default: DIR_labels)")
     a = p.parse_args(argv)
-    from .apps import check_sequence_dir
-
-    try:
-        check_sequence_dir(a.dir, "DIR")
-    except ValueError as e:
-        p.error(f"argument {e}")
     from .apps.annotator import serve_annotator
 
-    try:
-        app = serve_annotator(a.dir, host=a.host, port=a.port, camera=a.camera, checkpoint=a.checkpoint,
-                              device=a.device, export_dir=a.out)
-    except ValueError as e:
-        p.error(str(e))
+    app = _start_server(p, a.dir, lambda: serve_annotator(a.dir, host=a.host, port=a.port, camera=a.camera,
+                                                           checkpoint=a.checkpoint, device=a.device, export_dir=a.out))
     banner = f"sam4d-lite annotate: open {app.url} (Ctrl+C to stop){_loopback_note(a.host)}"
     return _serve_until_interrupted(app.stop, [banner])
 
@@ -195,18 +200,11 @@ def scene(argv: list[str]) -> int:
     p.add_argument("--host", default="127.0.0.1", help="address to bind (default: this machine only)")
     p.add_argument("--port", type=int, default=7000, help="web server port")
     a = p.parse_args(argv)
-    from .apps import check_sequence_dir
-
-    try:
-        check_sequence_dir(a.dir, "DIR")
-    except ValueError as e:
-        p.error(f"argument {e}")
     from .apps.scene_viewer import serve_scene
 
-    try:
-        viewer = serve_scene(a.dir, frame=a.frame, host=a.host, port=a.port, static=a.static)
-    except ValueError as e:
-        p.error(str(e))
+    viewer = _start_server(p, a.dir, lambda: serve_scene(a.dir, frame=a.frame, host=a.host, port=a.port,
+                                                          static=a.static))
+
     def on_line(text: str) -> None:
         if not text:
             return

@@ -143,26 +143,29 @@ def _mask_fields(out: dict, m: str, mask: torch.Tensor, frame: "FrameFeatures", 
         if has_img:
             out["img"][:, MASK] = torch.maximum(out["img"][:, MASK], mask.reshape(-1))
         if cross:
-            puv, front = _points_uv(frame)
-            S = frame.camera.image_size
-            cu = (puv[:, 0] * w4 / S).long()
-            cv = (puv[:, 1] * h4 / S).long()
-            ok = front & (cu >= 0) & (cu < w4) & (cv >= 0) & (cv < h4)
+            cell, ok = _point_cells(frame)
             f = torch.zeros(frame.num_points, device=mask.device)
-            f[ok] = mask[cv[ok], cu[ok]]
+            f[ok] = mask.reshape(-1)[cell[ok]]
             out["pts"][:, MASK] = torch.maximum(out["pts"][:, MASK], f)
     else:
         if has_pts:
             out["pts"][:, MASK] = torch.maximum(out["pts"][:, MASK], mask)
         if cross:
-            puv, front = _points_uv(frame)
-            S = frame.camera.image_size
-            cu = (puv[:, 0] * w4 / S).long()
-            cv = (puv[:, 1] * h4 / S).long()
-            ok = front & (cu >= 0) & (cu < w4) & (cv >= 0) & (cv < h4)
-            cells = torch.zeros(h4 * w4, device=mask.device)
-            cells = cells.scatter_reduce(0, cv[ok] * w4 + cu[ok], mask[ok], "amax")
+            cell, ok = _point_cells(frame)
+            cells = torch.zeros(h4 * w4, device=mask.device).scatter_reduce(0, cell[ok], mask[ok], "amax")
             out["img"][:, MASK] = torch.maximum(out["img"][:, MASK], cells)
+
+
+def _point_cells(frame: "FrameFeatures") -> tuple[torch.Tensor, torch.Tensor]:
+    """The stride-4 cell (flat index) each LiDAR point projects into, and whether it does."""
+    def make():
+        puv, front = _points_uv(frame)
+        h4, w4 = frame.image.s4.shape[-2:]
+        S = frame.camera.image_size
+        cu, cv = (puv[:, 0] * w4 / S).long(), (puv[:, 1] * h4 / S).long()
+        ok = front & (cu >= 0) & (cu < w4) & (cv >= 0) & (cv < h4)
+        return cv.clamp(0, h4 - 1) * w4 + cu.clamp(0, w4 - 1), ok
+    return frame.cache("point_cells", make)
 
 
 def prompt_fields(prompts: list[ObjectPrompt | None], frame: "FrameFeatures", modalities) -> dict[str, torch.Tensor]:
