@@ -503,6 +503,9 @@ def run_all(args) -> dict:
     out["figures"] = {"fig6": fig.name}
 
     mask_row = next(r for r in semi if r["prompt"] == "mask")
+
+    def semi_mask(pred, on, variant, **kw):  # Tables 3-6 compare models on the first-frame mask
+        return dict(run_semi(pred, on, args.camera, ("mask",), progress=False, **kw)[0], variant=variant)
     # Table 4: input modality.
     rows, notes = [dict(mask_row, variant="sam4d")], []
     single = {}
@@ -513,22 +516,19 @@ def run_all(args) -> dict:
             continue
         pred = build_predictor(str(path), v, args.device)
         single[v] = pred
-        r = run_semi(pred, seqs, args.camera, ("mask",), progress=False)[0]
-        rows.append(dict(r, variant=v))
+        rows.append(semi_mask(pred, seqs, v))
     proj_pred = single.get("camera-only", full)
     if proj_pred is full:
         notes.append("sam2-project: no camera-only model, so the full model's image masks are projected")
-    r = run_semi(proj_pred, seqs, args.camera, ("mask",), progress=False, project=True)[0]
-    rows.insert(0, dict(r, variant="sam2-project", image_nmp=r["image_nmp"], lidar_nmp=None))
+    rows.insert(0, dict(semi_mask(proj_pred, seqs, "sam2-project", project=True), lidar_nmp=None))
     add("modality", "Input modality (first-frame mask)", "Table 4", rows, "variant", "; ".join(notes) or None)
 
     # Table 3: generalisation to the nuscenes-like preset.
     nus = sel(load_sequences(args.data_nuscenes, "test-nuscenes", args.frames, args.max_sequences, progress=False))
-    rows = [dict(run_semi(full, nus, args.camera, ("mask",), progress=False)[0], variant="zero-shot")]
+    rows = [semi_mask(full, nus, "zero-shot")]
     path, note = _variant_path(args, "nuscenes"), None
     if path is not None:
-        rows.append(dict(run_semi(build_predictor(str(path), "sam4d", args.device), nus, args.camera, ("mask",),
-                                  progress=False)[0], variant="fine-tuned"))
+        rows.append(semi_mask(build_predictor(str(path), "sam4d", args.device), nus, "fine-tuned"))
     else:
         note = "fine-tuned: no checkpoint (train --init the shipped model --split train-nuscenes)"
     add("generalization", "Generalisation to the nuscenes-like preset (first-frame mask)", "Table 3", rows,
@@ -540,8 +540,7 @@ def run_all(args) -> dict:
     path, note = _variant_path(args, "low-res"), None
     if path is not None:
         lo = build_predictor(str(path), "sam4d", args.device)
-        rows.insert(0, dict(run_semi(lo, seqs, args.camera, ("mask",), progress=False)[0],
-                            variant=f"{lo.model.config.image_size}px / {lo.model.config.voxel_size} m",
+        rows.insert(0, dict(semi_mask(lo, seqs, f"{lo.model.config.image_size}px / {lo.model.config.voxel_size} m"),
                             paper_key="low-res"))
     else:
         note = "low resolution: no checkpoint (train --image-size 192 --voxel-size 0.35)"
@@ -549,11 +548,11 @@ def run_all(args) -> dict:
 
     # Table 6: ego-motion in memory attention; and our additions switched off at test time.
     no_ego = build_predictor(args.checkpoint, "no-ego", args.device)
-    rows = [dict(run_semi(no_ego, seqs, args.camera, ("mask",), progress=False)[0], variant="no-ego"),
+    rows = [semi_mask(no_ego, seqs, "no-ego"),
             dict(mask_row, variant="sam4d")]
     no_carry = build_predictor(args.checkpoint, "sam4d", args.device)
     no_carry.model.config.carry_masks = False
-    rows.append(dict(run_semi(no_carry, seqs, args.camera, ("mask",), progress=False)[0], variant="no mask carry"))
+    rows.append(semi_mask(no_carry, seqs, "no mask carry"))
     add("ego_motion", "Ego-motion in memory attention (first-frame mask)", "Table 6", rows, "variant",
         "same weights in every row. 'no-ego' leaves memory positions (Eq. 8) and the carried LiDAR masks "
         "where they were recorded; 'no mask carry' switches off sam4d-lite's mask carry (mask_carry.py), "

@@ -306,7 +306,7 @@ class SAM4DPredictor:
         None for an object without a result there."""
         have = [o for o in objs if prev_idx in o.results]
         prompts = {}
-        if have and 0 <= prev_idx < state.num_frames:
+        if have:  # a result on prev_idx means it is a frame of the sequence
             prev = self.frame_features(state, prev_idx)
             res = [o.results[prev_idx] for o in have]
             masks = {m: torch.stack([r.logits[m].float() for r in res]).to(self.device) for m in self.modalities}
