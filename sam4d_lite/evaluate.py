@@ -321,9 +321,10 @@ def _frame_iou(seq, t, camera, oid, out, ids, modalities):
     return float(np.mean(vals)) if vals else None
 
 
-def _score_track(scores, key, seq, camera, oid, outputs, prompted):
+def _score_track(scores, key, seq, camera, oid, outputs, prompted, first: int = 0):
+    """Add one object's tracked frames (from ``first`` on, prompted frames left out) to ``scores``."""
     for t, (ids, out) in outputs.items():
-        if t in prompted:
+        if t in prompted or t < first:
             continue
         fr = seq.frames[t]
         row = ids.index(oid)
@@ -335,61 +336,82 @@ def _score_track(scores, key, seq, camera, oid, outputs, prompted):
 
 def run_interactive(predictor, seqs, camera, mode: str, max_prompted: int = 4, threshold: float = 0.75,
                     progress=True) -> list[dict]:
-    """Fig. 6: offline and online interactive stream segmentation, one object at a time.
+    """Fig. 6: offline and online interactive stream segmentation.
 
-    Both start with 3 clicks on the object's first frame. ``offline``: propagate, then prompt the
+    Both start with 3 clicks on each object's first frame. ``offline``: propagate, then prompt the
     frame with the lowest IoU (one corrective click in the worse modality, with 3 clicks' budget
     as on the first frame) and propagate again, until ``max_prompted`` frames are prompted.
     ``online``: propagate frame by frame and prompt any frame whose IoU falls below
     ``threshold``, until the budget is spent. Rows: the scores after k prompted frames
-    (k = 1..max_prompted; unprompted frames only are scored, as DAVIS)."""
+    (k = 1..max_prompted; unprompted frames only are scored, as DAVIS).
+
+    The objects of a sequence are tracked together (the predictor batches them; each object's
+    result depends only on its own prompts and memory, so this equals one object at a time,
+    ``test_batched_objects_equal_one_at_a_time``) and each gets its own prompts.
+    """
     from tqdm import tqdm
 
     per_k = {k: StreamScores() for k in range(1, max_prompted + 1)}
     for si, (seq, objs) in enumerate(tqdm(seqs, desc=mode, disable=not progress, leave=False)):
-        state = predictor.init_state(seq, camera=camera)
-        for obj in objs:
-            predictor.reset_state(state)
-            mods = tuple(m for m in obj.first_modalities if m in predictor.modalities) or predictor.modalities[:1]
-            prompt_object(predictor, state, seq, obj, obj.first_frame, "3-click", mods, camera)
-            prompted = [obj.first_frame]
-            if mode == "offline":
-                for k in range(1, max_prompted + 1):
-                    outputs = {t: (ids, out) for t, ids, out in predictor.propagate_in_video(state)}
-                    _score_track(per_k[k], (si, obj.obj_id), seq, camera, obj.obj_id, outputs, set(prompted))
-                    if k == max_prompted:
-                        break
-                    cand = {t: _frame_iou(seq, t, camera, obj.obj_id, o, i, predictor.modalities)
-                            for t, (i, o) in outputs.items() if t not in prompted}
-                    cand = {t: v for t, v in cand.items() if v is not None}
-                    if not cand:
-                        for kk in range(k + 1, max_prompted + 1):
-                            _score_track(per_k[kk], (si, obj.obj_id), seq, camera, obj.obj_id, outputs, set(prompted))
-                        break
-                    t = min(cand, key=cand.get)
-                    i, o = outputs[t]
-                    for _ in range(3):
-                        i, o = _refine_click(predictor, state, seq, obj, t, o, i, camera)
-                    prompted.append(t)
-            else:
-                for k in range(1, max_prompted + 1):
-                    predictor.reset_state(state)
-                    prompt_object(predictor, state, seq, obj, obj.first_frame, "3-click", mods, camera)
-                    used, outputs, fixed = 1, {}, {obj.first_frame}
-                    for t, ids, out in predictor.propagate_in_video(state):
-                        v = _frame_iou(seq, t, camera, obj.obj_id, out, ids, predictor.modalities)
-                        if t != obj.first_frame and used < k and v is not None and v < threshold:
-                            for _ in range(3):
-                                ids, out = _refine_click(predictor, state, seq, obj, t, out, ids, camera)
-                            used += 1
-                            fixed.add(t)
-                        outputs[t] = (ids, out)
-                    _score_track(per_k[k], (si, obj.obj_id), seq, camera, obj.obj_id, outputs, fixed)
+        if objs:
+            _interactive_sequence(predictor, seq, objs, camera, mode, max_prompted, threshold, per_k, si)
     rows = []
     for k, sc in per_k.items():
         s = sc.summary()
         rows.append(dict(prompt="3-click", prompt_modality="both", prompted_frames=k, **{kk: s[kk] for kk in KEYS}))
     return rows
+
+
+def _interactive_sequence(predictor, seq, objs, camera, mode, max_prompted, threshold, per_k, seq_key) -> None:
+    """``run_interactive`` on one sequence: adds to ``per_k[k]`` (the scores after k prompted
+    frames) under the keys (seq_key, obj_id)."""
+    state = predictor.init_state(seq, camera=camera)
+    first = {o.obj_id: o.first_frame for o in objs}
+
+    def start():
+        predictor.reset_state(state)
+        for obj in objs:
+            mods = tuple(m for m in obj.first_modalities if m in predictor.modalities) or predictor.modalities[:1]
+            prompt_object(predictor, state, seq, obj, obj.first_frame, "3-click", mods, camera)
+        return {o.obj_id: [o.first_frame] for o in objs}
+
+    def score(k, outputs, prompted):
+        for oid, frames in prompted.items():
+            _score_track(per_k[k], (seq_key, oid), seq, camera, oid, outputs, set(frames), first[oid])
+
+    if mode == "offline":
+        prompted = start()
+        for k in range(1, max_prompted + 1):
+            outputs = {t: (ids, out) for t, ids, out in predictor.propagate_in_video(state)}
+            score(k, outputs, prompted)
+            if k == max_prompted:
+                break
+            for obj in objs:
+                cand = {t: _frame_iou(seq, t, camera, obj.obj_id, o, i, predictor.modalities)
+                        for t, (i, o) in outputs.items() if t > obj.first_frame and t not in prompted[obj.obj_id]}
+                cand = {t: v for t, v in cand.items() if v is not None}
+                if not cand:  # nothing left to prompt: its later rows repeat this one
+                    continue
+                t = min(cand, key=cand.get)
+                i, o = outputs[t]
+                for _ in range(3):
+                    i, o = _refine_click(predictor, state, seq, obj, t, o, i, camera)
+                prompted[obj.obj_id].append(t)
+        return
+    for k in range(1, max_prompted + 1):
+        prompted, outputs = start(), {}
+        for t, ids, out in predictor.propagate_in_video(state):
+            for obj in objs:
+                oid = obj.obj_id
+                if t <= obj.first_frame or len(prompted[oid]) >= k:
+                    continue
+                v = _frame_iou(seq, t, camera, oid, out, ids, predictor.modalities)
+                if v is not None and v < threshold:
+                    for _ in range(3):
+                        ids, out = _refine_click(predictor, state, seq, obj, t, out, ids, camera)
+                    prompted[oid].append(t)
+            outputs[t] = (ids, out)
+        score(k, outputs, prompted)
 
 
 def plot_interactive(rows_by_mode: dict[str, list[dict]], png: str | Path) -> None:

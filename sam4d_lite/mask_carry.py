@@ -17,8 +17,14 @@ smaller than one stride-16 token, so the dense embedding alone loses them):
   paper's sense) and every current point takes the largest probability among the moved points in
   its own and the 26 neighbouring ``voxel`` cells. Moving objects land a little off; the decoder,
   trained on carried masks, learns to correct that from the features and the memory.
-- Image: the previous stride-4 mask probabilities as they are (the camera moves with the ego;
-  at 10 Hz an object shifts a few pixels between frames).
+- Image: the previous stride-4 mask probabilities, moved in the image plane by the motion the
+  LiDAR sees (``image_motion``): the object's previous points, projected before and after the
+  ego-motion plus the object's own shift (where its carried points landed), give pixel
+  correspondences, and a scale and translation fitted to them warps the mask. Without it the
+  carried image mask stays where it was while the camera drives past, and the decoder, which
+  learns to refine the carry, follows it slowly (measured: a parked car's image IoU fell from
+  0.94 to 0.09 over 19 frames while its LiDAR IoU stayed at 0.99). An object with fewer than
+  ``MIN_WARP_POINTS`` points keeps its image mask where it was.
 
 An object judged absent in a modality on the previous frame (object score <= 0) carries an
 empty mask there. Memory attention (MCMA) still runs and still trains; the carry only gives the
@@ -31,10 +37,12 @@ import itertools
 
 import torch
 
-from .geometry import relative_pose, transform_points
+from .geometry import project, relative_pose, transform_points
 from .prompts import ModalityPrompt, ObjectPrompt
 
 CARRY_VOXEL = 0.5  # metres: LiDAR rescans a surface a few tens of cm away from its last samples
+MIN_WARP_POINTS = 3  # object points (in front of the camera) needed to fit the image warp
+SCALE_RANGE = (0.67, 1.5)  # an object's apparent size changes by far less between two frames at 10 Hz
 
 _OFFSETS = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.long)
 
@@ -74,21 +82,90 @@ def carry_points(prev_points: torch.Tensor, prev_probs: torch.Tensor, T_t_from_p
     return out
 
 
+def image_motion(prev_points: torch.Tensor, prev_probs: torch.Tensor, carried: torch.Tensor,
+                 T_t_from_prev: torch.Tensor | None, points: torch.Tensor, K: torch.Tensor,
+                 camera_to_lidar: torch.Tensor) -> torch.Tensor:
+    """Per-object image-plane motion ``u_t = s * u_prev + d`` estimated from LiDAR: (B, 3) rows (s, dx, dy).
+
+    ``prev_probs`` (B, N') the objects' point probabilities on the previous scan, ``carried`` (B, N)
+    the same carried onto the current scan (``carry_points``). Correspondences: each previous
+    object point p (probability > 0.5, in front of the camera) projects to u_prev, and to u_t at
+    ``T p + delta``, where ``delta`` is the object's own motion estimated as the shift between the
+    mean of its carried current points and the mean of its moved previous points (0 for a parked
+    car, up to the carry's reach for a moving one). s and d are the least-squares fit, s clamped
+    to ``SCALE_RANGE``; (1, 0, 0) where there are too few points.
+    """
+    B = prev_probs.shape[0]
+    out = prev_probs.new_zeros(B, 3)
+    out[:, 0] = 1.0
+    moved = prev_points.double() if T_t_from_prev is None else transform_points(T_t_from_prev.double(),
+                                                                                  prev_points.double())
+    K, c2l = K.double(), camera_to_lidar.double()
+    for b in range(B):
+        obj = prev_probs[b] > 0.5
+        cur = carried[b] > 0.5
+        if int(obj.sum()) < MIN_WARP_POINTS or not cur.any():
+            continue
+        delta = points[cur].double().mean(0) - moved[obj].mean(0)
+        u0, z0 = project(prev_points[obj].double(), K, c2l)
+        u1, z1 = project(moved[obj] + delta, K, c2l)
+        ok = (z0 > 0.1) & (z1 > 0.1)
+        if int(ok.sum()) < MIN_WARP_POINTS:
+            continue
+        u0, u1 = u0[ok], u1[ok]
+        c0, c1 = u0.mean(0), u1.mean(0)
+        a, b1 = u0 - c0, u1 - c1
+        var = float((a * a).sum())
+        s = float((a * b1).sum()) / var if var > 1e-6 else 1.0
+        s = min(max(s, SCALE_RANGE[0]), SCALE_RANGE[1])
+        d = c1 - s * c0
+        out[b] = torch.tensor([s, float(d[0]), float(d[1])], dtype=out.dtype)
+    return out
+
+
+def warp_image_probs(probs: torch.Tensor, motion: torch.Tensor, image_size: int) -> torch.Tensor:
+    """Stride-4 probabilities (B, h, w) of the model image (``image_size`` pixels square) moved by
+    ``motion`` (B, 3) = (s, dx, dy) in model pixels: out(u) = probs((u - d) / s), 0 outside."""
+    B, h, w = probs.shape
+    S = float(image_size)
+    # Cell centres in model pixels (integer-centred pixels, as prompt_fields._pixel_grid).
+    ys = (torch.arange(h, dtype=probs.dtype, device=probs.device) + 0.5) * (S / h) - 0.5
+    xs = (torch.arange(w, dtype=probs.dtype, device=probs.device) + 0.5) * (S / w) - 0.5
+    s, dx, dy = (motion[:, i].to(probs)[:, None] for i in range(3))
+    src_x = (xs[None] - dx) / s  # (B, w)
+    src_y = (ys[None] - dy) / s  # (B, h)
+    # grid_sample's normalised coordinates with align_corners=False: -1 and 1 are the outer pixel edges.
+    gx = (src_x + 0.5) / S * 2 - 1
+    gy = (src_y + 0.5) / S * 2 - 1
+    grid = torch.stack([gx[:, None, :].expand(B, h, w), gy[:, :, None].expand(B, h, w)], -1)
+    return torch.nn.functional.grid_sample(probs[:, None], grid, mode="bilinear", padding_mode="zeros",
+                                           align_corners=False)[:, 0]
+
+
 def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, torch.Tensor],
                   prev_points: torch.Tensor, prev_pose: torch.Tensor, points: torch.Tensor, pose: torch.Tensor,
-                  use_ego_motion: bool = True) -> list[ObjectPrompt]:
+                  use_ego_motion: bool = True, camera=None) -> list[ObjectPrompt]:
     """Dense prompts for B objects on the current frame from their previous-frame outputs.
 
     ``prev_masks[m]``: logits, (B, 4h, 4w) image or (B, N') points; ``prev_scores[m]`` (B,) object
-    score logits; poses are the frames' ``lidar_to_world``. Returns one ``ObjectPrompt`` per object
+    score logits; poses are the frames' ``lidar_to_world``; ``camera`` (a ``CameraGeometry``, the
+    same camera on both frames) lets the image mask follow the LiDAR (``image_motion``); without
+    it, or without LiDAR, the image mask stays in place. Returns one ``ObjectPrompt`` per object
     holding a probability mask for every modality in ``prev_masks``.
     """
+    probs = {m: torch.sigmoid(lg.detach().float()) * (prev_scores[m].detach() > 0).float().view(-1, *[1] * (lg.ndim - 1))
+             for m, lg in prev_masks.items()}
+    T = relative_pose(pose, prev_pose) if use_ego_motion else None
     per_mod = {}
-    for m, logits in prev_masks.items():
-        probs = torch.sigmoid(logits.detach().float()) * (prev_scores[m].detach() > 0).float().view(-1, *[1] * (logits.ndim - 1))
-        if m == "pts":
-            T = relative_pose(pose, prev_pose) if use_ego_motion else None
-            probs = carry_points(prev_points.to(probs.device), probs, T, points.to(probs.device))
-        per_mod[m] = probs
+    if "pts" in probs:
+        prev_points, points = prev_points.to(probs["pts"].device), points.to(probs["pts"].device)
+        per_mod["pts"] = carry_points(prev_points, probs["pts"], T, points)
+    if "img" in probs:
+        per_mod["img"] = probs["img"]
+        if "pts" in probs and camera is not None:
+            # The ungated point probabilities: an object the image judged absent still moves by its LiDAR.
+            pts_probs = torch.sigmoid(prev_masks["pts"].detach().float())
+            motion = image_motion(prev_points, pts_probs, per_mod["pts"], T, points, camera.K, camera.camera_to_lidar)
+            per_mod["img"] = warp_image_probs(probs["img"], motion, camera.image_size)
     B = next(iter(per_mod.values())).shape[0] if per_mod else 0
     return [ObjectPrompt({m: ModalityPrompt(mask=p[b]) for m, p in per_mod.items()}) for b in range(B)]

@@ -333,7 +333,7 @@ class SAM4DLite(nn.Module):
 
         return carry_prompts({m: prev_masks[m] for m in self.modalities}, prev_scores, prev.points,
                              prev.lidar_to_world, frame.points, frame.lidar_to_world,
-                             use_ego_motion=self.config.use_ego_motion)
+                             use_ego_motion=self.config.use_ego_motion, camera=frame.camera)
 
     # ------------------------------------------------------------------------------ helpers
     def upsample_image_logits(self, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:

@@ -236,14 +236,20 @@ class SAM4DPredictor:
         frame = self.frame_features(state, frame_idx)
         prompt = obj.prompts[frame_idx]
         # The decoder's prompt for this call: the stored prompt, plus (for a correction click) the
-        # previous logits of this frame as a dense prompt, as SAM does. Not stored: the next click
-        # must see the newest logits, not these.
+        # previous logits of this frame as a dense prompt, as SAM does — in every modality the
+        # object was found in, not only the clicked one (a click in the image must refine the LiDAR
+        # mask too, not replace it with what the click alone implies; the trainer's corrective
+        # prompts do the same). Not stored: the next click must see the newest logits, not these.
         call = ObjectPrompt({m: ModalityPrompt(p.points, p.labels, p.box, p.mask) for m, p in prompt.by_modality.items()})
         if refine and frame_idx in obj.results:
-            prev = obj.results[frame_idx].logits
-            for m, mp in call.by_modality.items():
-                if mp.mask is None and (mp.points is not None or mp.box is not None):
-                    mp.mask = self._prev_mask_prompt(m, prev[m].float().to(self.device), frame)
+            res = obj.results[frame_idx]
+            for m in self.modalities:
+                mp = call.by_modality.get(m)
+                if mp is not None and (mp.mask is not None or (mp.points is None and mp.box is None)):
+                    continue  # a given mask stays as given
+                if mp is None and res.object_score[m] <= 0:
+                    continue  # judged absent there: nothing to refine
+                call.get(m).mask = self._prev_mask_prompt(m, res.logits[m].float().to(self.device), frame)
         out = self.model.track_step(frame, [call], [obj.bank.select(frame_idx)], multimask=self._multimask(prompt))
         override = {}
         for m in self.modalities:  # a mask prompt is the output, as SAM2 does

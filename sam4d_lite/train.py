@@ -206,6 +206,12 @@ class SimConfig:
     second_prompt_prob: float = 0.5
     correct_prob: float = 0.5
     box_noise: float = 0.1
+    # Our addition (with mask_carry.py): on a tracked frame, each object's carried mask is emptied
+    # in one random modality with this probability. At inference an object entering a modality's
+    # view (a far car reaching the LiDAR grid, a car leaving the camera's edge and coming back) has
+    # an empty carry there; in short training clips that almost never happens, and without this the
+    # decoder learns "empty carry -> absent" and never picks such an object up.
+    carry_drop: float = 0.2
 
 
 def first_prompt(clip_frame, o: int, rng: np.random.Generator, sim: SimConfig, modalities, S: int) -> ObjectPrompt:
@@ -270,6 +276,21 @@ def corrective_prompt(model: SAM4DLite, out: TrackOutput, clip_frame, o: int, pr
     return prompt
 
 
+def drop_carry(prompts: list[ObjectPrompt | None], rng: np.random.Generator, p: float) -> list[ObjectPrompt | None]:
+    """``SimConfig.carry_drop``: each carried prompt with two modalities has, with probability p,
+    one modality's mask replaced by an empty one (what an object absent there carries)."""
+    if p <= 0:
+        return prompts
+    out = []
+    for pr in prompts:
+        mods = sorted(pr.by_modality) if pr is not None else []
+        if len(mods) > 1 and rng.random() < p:
+            m = mods[int(rng.integers(len(mods)))]
+            pr = ObjectPrompt({**pr.by_modality, m: ModalityPrompt(mask=torch.zeros_like(pr.by_modality[m].mask))})
+        out.append(pr)
+    return out
+
+
 def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w: LossWeights) -> tuple[torch.Tensor, dict]:
     """Track one clip with simulated prompts; returns the mean loss over frames and log values."""
     cfg = model.config
@@ -319,7 +340,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
             for b, e in zip(banks, entries):
                 b.add(e)
             continue
-        carried = model.carry_prompts(*prev, feats)
+        carried = drop_carry(model.carry_prompts(*prev, feats), rng, sim.carry_drop)
         if t == second:
             out = model.track_step(feats, carried, memories)
             add(*step_loss(model, out, cf, feats, w))
@@ -617,6 +638,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--config", choices=["lite", "base"], default="lite")
     p.add_argument("--tiny", action="store_true", help="a very small model (tests, smoke runs)")
     p.add_argument("--no-rerun", action="store_true")
+    p.add_argument("--carry-drop", type=float, default=SimConfig.carry_drop,
+                   help="probability that a tracked object's carried mask is emptied in one modality")
     p.add_argument("--export", action="store_true",
                    help="afterwards, ship OUT/last.pt into the package (sam4d_lite/checkpoints/) with its log and curves")
     for f in fields(TrainConfig):
@@ -629,7 +652,8 @@ def main(argv: list[str] | None = None) -> None:
         p.error("--labels takes 'truth' or 'pseudo DIR'")
     tc = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)
                         if f.type in ("int", "float", int, float) and f.name != "image_size"},
-                     variant=a.variant, image_size=a.image_size, split=a.split)
+                     variant=a.variant, image_size=a.image_size, split=a.split,
+                     sim=SimConfig(carry_drop=a.carry_drop))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)

@@ -68,9 +68,12 @@ def save_strip(path, tiles: list[np.ndarray], ncols: int = 6, labels: list[str] 
     tiles = [cv2.resize(t, (w, h), interpolation=cv2.INTER_NEAREST) if t.shape[:2] != (h, w) else t for t in tiles]
     if labels:
         tiles = [t.copy() for t in tiles]
+        font, scale = cv2.FONT_HERSHEY_SIMPLEX, 0.4
         for t, s in zip(tiles, labels):
-            cv2.putText(t, s, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 3, cv2.LINE_AA)
-            cv2.putText(t, s, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+            # White on a dark box: an outline drawn as thicker text is laid out wider than the text.
+            (tw, th), base = cv2.getTextSize(s, font, scale, 1)
+            cv2.rectangle(t, (0, 0), (tw + 7, th + base + 6), (0, 0, 0), -1)
+            cv2.putText(t, s, (4, th + 3), font, scale, (255, 255, 255), 1, cv2.LINE_AA)
     rows = []
     for r in range(0, len(tiles), ncols):
         row = tiles[r: r + ncols]

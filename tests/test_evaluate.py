@@ -11,6 +11,7 @@ from data_synth import SceneConfig, generate_sequence, save_sequence
 from sam4d_lite import evaluate as E
 from sam4d_lite.checkpoint import save_model
 from sam4d_lite.model import SAM4DLite
+from sam4d_lite.predictor import SAM4DPredictor
 from sam4d_lite.train import tiny_config
 
 KEYS = {"prompt", "prompt_modality", "image_miou", "image_jf", "image_nmp", "lidar_miou", "lidar_nmp"}
@@ -113,3 +114,22 @@ def test_all_writes_every_table_and_the_findings(setup, tmp_path):
     assert len(res["sections"]["generalization"]["rows"]) == 2 and len(res["sections"]["resolution"]["rows"]) == 2
     assert all(f["holds"] in (True, False) for f in res["findings"]), res["findings"]
     assert len(res["findings"]) >= 10
+
+
+@pytest.mark.parametrize("mode", ["offline", "online"])
+def test_interactive_objects_together_score_as_one_at_a_time(setup, mode):
+    """run_interactive tracks a sequence's objects together; each object's figures must be those of
+    running it alone (mIoU is a mean over objects, so the mean of the single runs)."""
+    _, seq = setup
+    torch.manual_seed(0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    objs = E.select_objects(seq, min_pixels=20, min_points=5)[:3]
+    assert len(objs) >= 2
+    together = E.run_interactive(pred, [(seq, objs)], "FRONT", mode, max_prompted=2, threshold=0.99, progress=False)
+    alone = [E.run_interactive(pred, [(seq, [o])], "FRONT", mode, max_prompted=2, threshold=0.99, progress=False)
+             for o in objs]
+    for k, row in enumerate(together):
+        for key in ("image_miou", "lidar_miou"):
+            vals = [a[k][key] for a in alone if a[k][key] is not None]
+            assert row[key] == pytest.approx(float(np.mean(vals)), abs=0.5)
+    assert any(r["image_miou"] or r["lidar_miou"] for r in together), "all-zero scores would make this vacuous"

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import torch
 
-from sam4d_lite.geometry import se3_inverse, transform_points
-from sam4d_lite.mask_carry import carry_points, carry_prompts
+from sam4d_lite.geometry import project, se3_inverse, transform_points
+from sam4d_lite.mask_carry import carry_points, carry_prompts, image_motion, warp_image_probs
 
 
 def _pose(yaw: float, t) -> torch.Tensor:
@@ -79,3 +79,65 @@ def test_absent_object_carries_an_empty_mask_and_image_is_kept():
 def test_bad_shapes_are_named():
     with pytest.raises(ValueError, match="prev_probs"):
         carry_points(torch.rand(5, 3), torch.rand(2, 4), None, torch.rand(3, 3))
+
+
+# ---------------------------------------------------------------------------------- the image warp
+
+
+# A forward-looking camera on the ego: camera z = LiDAR x, camera x = -LiDAR y, camera y = -LiDAR z.
+_C2L = torch.tensor([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=torch.float64)
+_K = torch.tensor([[100.0, 0, 127.5], [0, 100.0, 127.5], [0, 0, 1]], dtype=torch.float64)
+
+
+def _footprint(points: torch.Tensor, size: int = 64, S: int = 256) -> torch.Tensor:
+    """Stride-4 cells (size x size) that the points project into: the reference rasteriser."""
+    uv, z = project(points.double(), _K, _C2L)
+    out = torch.zeros(size, size)
+    c = torch.floor((uv + 0.5) * size / S).long()
+    ok = (z > 0) & (c >= 0).all(1) & (c < size).all(1)
+    out[c[ok, 1], c[ok, 0]] = 1.0
+    return out
+
+
+def test_identity_and_whole_cell_warps_are_exact():
+    g = torch.Generator().manual_seed(3)
+    probs = torch.rand(2, 64, 64, generator=g)
+    same = warp_image_probs(probs, torch.tensor([[1.0, 0, 0], [1.0, 0, 0]]), 256)
+    assert torch.allclose(same, probs, atol=1e-6)
+    moved = warp_image_probs(probs, torch.tensor([[1.0, 8.0, -4.0], [1.0, 0, 0]]), 256)  # 2 cells right, 1 up
+    assert torch.allclose(moved[0, :-1, 2:], probs[0, 1:, :-2], atol=1e-6)
+    assert (moved[0, :, :2] == 0).all() and (moved[0, -1] == 0).all()  # nothing comes in from outside
+
+
+def test_image_motion_follows_a_static_object_under_ego_motion():
+    """A plane facing the camera 10 m ahead; the ego drives 1 m towards it: the image footprint
+    grows by 10/9 about the principal point, which the fitted warp must reproduce."""
+    ys, zs = torch.meshgrid(torch.linspace(1.0, 2.6, 30), torch.linspace(-0.5, 1.0, 30), indexing="ij")
+    plane = torch.stack([torch.full_like(ys, 10.0), ys, zs], -1).reshape(-1, 3)
+    T = torch.eye(4, dtype=torch.float64)
+    T[0, 3] = -1.0  # previous LiDAR coordinates -> current ones
+    cur = transform_points(T, plane.double()).float()
+    probs = torch.ones(1, len(plane))
+    carried = carry_points(plane, probs, T, cur)
+    motion = image_motion(plane, probs, carried, T, cur, _K, _C2L)
+    s, dx, dy = motion[0].tolist()
+    assert s == pytest.approx(10 / 9, rel=1e-3)
+    u0, _ = project(plane.double(), _K, _C2L)
+    u1, _ = project(cur.double(), _K, _C2L)
+    assert torch.allclose(s * u0 + torch.tensor([dx, dy], dtype=torch.float64), u1, atol=1e-3)
+    before, after = _footprint(plane), _footprint(cur)
+    warped = warp_image_probs(before[None], motion, 256)[0] > 0.5
+
+    def iou(a, b):
+        return float((a & b).sum() / (a | b).sum())
+
+    assert iou(warped, after > 0) > 0.95 > iou(before > 0, after > 0) + 0.1
+
+
+def test_image_motion_needs_points():
+    T = torch.eye(4, dtype=torch.float64)
+    pts = torch.rand(10, 3) + torch.tensor([5.0, 0, 0])
+    probs = torch.zeros(1, 10)
+    probs[0, :2] = 1.0  # two points: too few to fit a warp
+    motion = image_motion(pts, probs, probs, T, pts, _K, _C2L)
+    assert motion.tolist() == [[1.0, 0.0, 0.0]]

@@ -176,3 +176,30 @@ def test_propagated_frames_get_the_carried_masks(seq, carry, monkeypatch):
     first = seen[0][0].by_modality["pts"].mask  # frame 1 carries frame 0's mask prompt
     assert first.shape == (len(seq.frames[1].points),) and first.max() > 0.99
     assert (first > 0.5).sum() > 0.5 * (seq.frames[1].point_instance == inst).sum()
+
+
+@pytest.mark.parametrize("found_in_lidar", [True, False])
+def test_a_correction_click_refines_both_modalities(seq, found_in_lidar, monkeypatch):
+    """A corrective image click (clear_old_points=False) sends the frame's previous masks of every
+    modality the object was found in as dense prompts, as the trainer's corrective prompts do;
+    a modality where it was judged absent gets none."""
+    torch.manual_seed(0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    state = pred.init_state(seq)
+    oid, u, v = _some_instance(seq)
+    pred.add_new_points_or_box(state, 0, oid, points=[[u, v]], labels=[1])
+    res = state.objects[oid].results[0]
+    res.object_score["pts"] = 3.0 if found_in_lidar else -3.0
+    seen = []
+    real = pred.model.track_step
+    monkeypatch.setattr(pred.model, "track_step", lambda f, prompts, mem, **kw: seen.append(prompts) or real(f, prompts, mem, **kw))
+    pred.add_new_points_or_box(state, 0, oid, points=[[u + 2, v]], labels=[0], clear_old_points=False)
+    call = seen[0][0]
+    assert len(call.by_modality["img"].points) == 2
+    assert torch.allclose(call.by_modality["img"].mask, torch.sigmoid(res.logits["img"].float()))
+    if found_in_lidar:
+        assert torch.allclose(call.by_modality["pts"].mask, torch.sigmoid(res.logits["pts"].float()))
+        assert call.by_modality["pts"].points is None
+    else:
+        assert "pts" not in call.by_modality
+    assert "pts" not in state.objects[oid].prompts[0].by_modality  # the stored prompt is only what was given

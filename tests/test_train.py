@@ -162,3 +162,22 @@ def test_half_checkpoint_and_variant_init_from_the_full_model(tmp_path):
     assert fresh == ["mask_decoder.field_gain.img (partly)"]
     g = again.state_dict()["mask_decoder.field_gain.img"]
     assert torch.equal(g[:-1], old["mask_decoder.field_gain.img"]) and g[-1] == 6.0
+
+
+def test_drop_carry_empties_one_modality_of_two():
+    import numpy as np
+    import torch
+
+    from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
+    from sam4d_lite.train import drop_carry
+
+    prompts = [ObjectPrompt({"img": ModalityPrompt(mask=torch.ones(4, 4)), "pts": ModalityPrompt(mask=torch.ones(9))})
+               for _ in range(20)] + [ObjectPrompt({"pts": ModalityPrompt(mask=torch.ones(9))})]
+    dropped = drop_carry(prompts, np.random.default_rng(0), 1.0)
+    for pr in dropped[:-1]:
+        empty = [m for m, mp in pr.by_modality.items() if not mp.mask.any()]
+        assert len(empty) == 1 and pr.by_modality[{"img": "pts", "pts": "img"}[empty[0]]].mask.all()
+    assert {m for pr in dropped[:-1] for m, mp in pr.by_modality.items() if not mp.mask.any()} == {"img", "pts"}
+    assert dropped[-1].by_modality["pts"].mask.all()  # one modality: nothing to drop
+    assert prompts[0].by_modality["img"].mask.all()  # the inputs are left alone
+    assert drop_carry(prompts, np.random.default_rng(0), 0.0) is prompts
