@@ -25,6 +25,28 @@ import json
 from pathlib import Path
 
 
+def target_mix(root: Path, labels: str, clips: int = 40) -> dict:
+    """Which modalities the training targets are present in, over ``clips`` sampled single-frame
+    clips (fractions). The recipe asks for 0.5 both / 0.25 / 0.25, but a label set with few
+    single-modality objects fills those slots with objects in both: a model trained on it sees
+    the other modality present more often, which decides what its object-score head learns."""
+    import numpy as np
+
+    from sam4d_lite.data import ClipDataset
+
+    dirs = sorted(p for p in root.iterdir() if (p / "meta.json").is_file())
+    ds = ClipDataset([str(d) for d in dirs], clip_len=1, max_objects=24, image_size=256, labels=labels)
+    rng = np.random.default_rng(0)
+    counts = {"both": 0, "img_only": 0, "pts_only": 0}
+    for _ in range(clips):
+        f = ds.sample(rng).frames[0]
+        for a, b in zip(f.img_present.tolist(), f.pts_present.tolist()):
+            if a or b:
+                counts["both" if a and b else "img_only" if a else "pts_only"] += 1
+    n = max(1, sum(counts.values()))
+    return {k: round(v / n, 3) for k, v in counts.items()}
+
+
 def main(argv=None) -> dict:
     p = argparse.ArgumentParser()
     p.add_argument("--sequences", type=int, default=8)
@@ -79,11 +101,13 @@ def main(argv=None) -> dict:
     gap = {key(t): {m: round(t[m] - p[m], 2) for m in ("image_miou", "lidar_miou")}
            for t, p in zip(tables["truth"], tables["pseudo"])}
     fused = [r["fused_lidar_kept"]["mean_iou"] for r in reports if r and "fused_lidar_kept" in r]
+    mix = {labels: target_mix(data, labels) for labels, data in (("truth", truth_dir), ("pseudo", pseudo_dir))}
     result = {
         "sequences": a.sequences, "frames": a.frames, "steps": a.steps,
         "pseudo_label_lidar_mean_iou_kept": round(float(np.mean(fused)), 3) if fused else None,
         "trained_on_truth": tables["truth"], "trained_on_pseudo": tables["pseudo"],
         "gap_truth_minus_pseudo": gap,
+        "training_targets_by_modality": mix,
     }
     print(json.dumps(result, indent=2))
     (out / "result.json").write_text(json.dumps(result, indent=2))

@@ -250,7 +250,7 @@ class SAM4DPredictor:
                 if mp is None and res.object_score[m] <= 0:
                     continue  # judged absent there: nothing to refine
                 call.get(m).mask = self._prev_mask_prompt(m, res.logits[m].float().to(self.device), frame)
-        out = self.model.track_step(frame, [call], [obj.bank.select(frame_idx)], multimask=self._multimask(prompt))
+        out = self.model.track_step(frame, [call], [obj.bank.select(frame_idx)], multimask=self._multimask(call))
         override = {}
         for m in self.modalities:  # a mask prompt is the output, as SAM2 does
             mp = prompt.by_modality.get(m)

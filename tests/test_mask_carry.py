@@ -141,3 +141,20 @@ def test_image_motion_needs_points():
     probs[0, :2] = 1.0  # two points: too few to fit a warp
     motion = image_motion(pts, probs, probs, T, pts, _K, _C2L)
     assert motion.tolist() == [[1.0, 0.0, 0.0]]
+
+
+def test_image_motion_is_not_trusted_where_the_modalities_disagree():
+    """The LiDAR motion moves the image mask only if the object's points project into it."""
+    ys, zs = torch.meshgrid(torch.linspace(1.0, 2.6, 30), torch.linspace(-0.5, 1.0, 30), indexing="ij")
+    plane = torch.stack([torch.full_like(ys, 10.0), ys, zs], -1).reshape(-1, 3)
+    T = torch.eye(4, dtype=torch.float64)
+    T[0, 3] = -1.0
+    cur = transform_points(T, plane.double()).float()
+    probs = torch.ones(1, len(plane))
+    carried = carry_points(plane, probs, T, cur)
+    agree = image_motion(plane, probs, carried, T, cur, _K, _C2L, prev_image=_footprint(plane)[None], image_size=256)
+    assert agree[0, 0] == pytest.approx(10 / 9, rel=1e-3)
+    elsewhere = torch.zeros(1, 64, 64)
+    elsewhere[0, :5, :5] = 1.0  # the image mask is on something else
+    apart = image_motion(plane, probs, carried, T, cur, _K, _C2L, prev_image=elsewhere, image_size=256)
+    assert apart.tolist() == [[1.0, 0.0, 0.0]]

@@ -203,3 +203,22 @@ def test_a_correction_click_refines_both_modalities(seq, found_in_lidar, monkeyp
     else:
         assert "pts" not in call.by_modality
     assert "pts" not in state.objects[oid].prompts[0].by_modality  # the stored prompt is only what was given
+
+
+def test_a_click_on_a_tracked_frame_refines_a_single_mask(seq, monkeypatch):
+    """SAM's rule: several candidates only for a lone click with nothing else; a click that refines
+    a tracked frame comes with that frame's masks, so it gets one output (as in training)."""
+    torch.manual_seed(0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    state = pred.init_state(seq)
+    oid, u, v = _some_instance(seq)
+    calls = []
+    real = pred.model.track_step
+    monkeypatch.setattr(pred.model, "track_step",
+                        lambda f, prompts, mem, multimask=False: calls.append(multimask) or real(f, prompts, mem, multimask=multimask))
+    pred.add_new_points_or_box(state, 0, oid, points=[[u, v]], labels=[1])
+    assert calls == [True]  # a lone first click
+    list(pred.propagate_in_video(state, max_frame_num_to_track=1))
+    calls.clear()
+    pred.add_new_points_or_box(state, 1, oid, points=[[u, v]], labels=[1], clear_old_points=False)
+    assert calls == [False]
