@@ -58,6 +58,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/synth.py
 	$(BIN)/python bench/predictor.py
 	$(BIN)/python bench/engine.py
+	$(BIN)/python bench/decoder_diagnostics.py
 
 clean:
 	rm -rf $(VENV) out runs *.egg-info

@@ -1,0 +1,100 @@
+"""Two measurements of what limits the image figures, printed as JSON.
+
+    python bench/decoder_diagnostics.py [--checkpoint CKPT] [--sequences 3]
+
+1. ``stride4_ceiling``: the mean IoU that *perfect* logits at the decoder's output resolution
+   (stride 4 of the model image) reach after the predictor's upsampling, on the test split's
+   evaluated objects; and the same at stride 2. No model involved: it bounds every image mIoU.
+2. ``redecode``: the decoder as a refiner of its own masks. On one frame, with the true masks as
+   the first carried prompt and no memory, the output is fed back as the next carried prompt on
+   the *same* frame, six times. A stable refiner keeps its IoU; tracking compounds whatever is
+   lost per pass. Also the mean image centroid offset (pixels, +y is down) per pass.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+
+def _area(mask: np.ndarray, size: int) -> torch.Tensor:
+    return F.interpolate(torch.tensor(mask, dtype=torch.float32)[None, None], size=(size, size), mode="area")[0, 0]
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser()
+    p.add_argument("--checkpoint", default=None)
+    p.add_argument("--sequences", type=int, default=3)
+    p.add_argument("--passes", type=int, default=6)
+    a = p.parse_args(argv)
+    from sam4d_lite import evaluate as E
+    from sam4d_lite.metrics import iou
+    from sam4d_lite.model import FrameInput
+
+    pred = E.build_predictor(a.checkpoint, "sam4d", "cpu")
+    model = pred.model.eval()
+    S = model.config.image_size
+    seqs = [E.within_lidar_range(s, model.config.point_range)
+            for s in E.load_sequences(None, "test", 20, a.sequences, progress=False)]
+
+    ceiling = {}
+    for stride in (4, 2):
+        vals, small = [], []
+        for s in seqs:
+            for o in E.select_objects(s, "FRONT"):
+                for t in range(0, len(s.frames), 4):
+                    g = s.frames[t].instance_maps["FRONT"] == o.obj_id
+                    if g.sum() < 20:
+                        continue
+                    lo = _area(_area(g, S).numpy(), S // stride)
+                    up = F.interpolate(((lo - 0.5) * 20)[None, None], size=g.shape, mode="bilinear")[0, 0].numpy() > 0
+                    vals.append(iou(up, g))
+                    if g.sum() < 300:
+                        small.append(iou(up, g))
+        ceiling[f"stride_{stride}"] = {"mean_iou": round(float(np.mean(vals)), 3),
+                                       "mean_iou_under_300_px": round(float(np.mean(small)), 3), "n": len(vals)}
+
+    hist = {m: np.zeros(a.passes + 1) for m in ("img", "pts")}
+    dy = np.zeros(a.passes + 1)
+    n = 0
+    with torch.inference_mode():
+        for s in seqs:
+            t = min(3, len(s.frames) - 1)
+            fr = s.frames[t]
+            ids = [o.obj_id for o in E.select_objects(s, "FRONT")[:8]
+                   if (fr.instance_maps["FRONT"] == o.obj_id).sum() > 100 and (fr.point_instance == o.obj_id).sum() > 20]
+            if not ids:
+                continue
+            feats = model.encode_frame(FrameInput.from_sequence(s, t))
+            h4 = feats.image.s4.shape[-1]
+            gi = [fr.instance_maps["FRONT"] == i for i in ids]
+            gp = [fr.point_instance == i for i in ids]
+            logits = {"img": (torch.stack([_area(g, h4) for g in gi]) - 0.5) * 20,
+                      "pts": (torch.stack([torch.tensor(g, dtype=torch.float32) for g in gp]) - 0.5) * 20}
+            scores = {m: torch.full((len(ids),), 5.0) for m in logits}
+            for k in range(a.passes + 1):
+                up = F.interpolate(logits["img"][:, None], size=gi[0].shape, mode="bilinear")[:, 0].numpy() > 0
+                for b in range(len(ids)):
+                    hist["img"][k] += iou(up[b], gi[b])
+                    hist["pts"][k] += iou(logits["pts"][b].numpy() > 0, gp[b])
+                    if up[b].any():
+                        dy[k] += np.nonzero(up[b])[0].mean() - np.nonzero(gi[b])[0].mean()
+                if k == a.passes:
+                    break
+                out = model.track_step(feats, model.carry_prompts(feats, logits, scores, feats), [[] for _ in ids])
+                logits, scores = dict(out.masks), dict(out.object_score)
+            n += len(ids)
+    res = {"checkpoint": str(a.checkpoint or "shipped"), "stride4_ceiling": ceiling,
+           "redecode": {"objects": n, "image_iou_per_pass": np.round(hist["img"] / max(n, 1), 3).tolist(),
+                        "lidar_iou_per_pass": np.round(hist["pts"] / max(n, 1), 3).tolist(),
+                        "image_centroid_dy_px_per_pass": np.round(dy / max(n, 1), 2).tolist()}}
+    print(json.dumps(res, indent=2))
+    return res
+
+
+if __name__ == "__main__":
+    main()
