@@ -23,8 +23,10 @@ smaller than one stride-16 token, so the dense embedding alone loses them):
   correspondences, and a scale and translation fitted to them warps the mask. Without it the
   carried image mask stays where it was while the camera drives past, and the decoder, which
   learns to refine the carry, follows it slowly (measured: a parked car's image IoU fell from
-  0.94 to 0.09 over 19 frames while its LiDAR IoU stayed at 0.99). An object with fewer than
-  ``MIN_WARP_POINTS`` points keeps its image mask where it was.
+  0.94 to 0.09 over 19 frames while its LiDAR IoU stayed at 0.99). The warp is used only where
+  the two modalities agreed on the object on the previous frame (``MIN_AGREEMENT``); an object
+  with fewer than ``MIN_WARP_POINTS`` points, or whose modalities disagree, keeps its image mask
+  where it was.
 
 An object judged absent in a modality on the previous frame (object score <= 0) carries an
 empty mask there. Memory attention (MCMA) still runs and still trains; the carry only gives the
@@ -103,6 +105,8 @@ def image_motion(prev_points: torch.Tensor, prev_probs: torch.Tensor, carried: t
     (after a weak prompt the LiDAR mask can be on another object, and would drag the image mask
     along: measured, it raised image NMP of 1-click tracking from 28 to 51).
     """
+    if prev_image is not None and image_size is None:
+        raise ValueError("image_motion: `image_size` (the model image's side) is needed with `prev_image`")
     B = prev_probs.shape[0]
     out = prev_probs.new_zeros(B, 3)
     out[:, 0] = 1.0
@@ -180,9 +184,7 @@ def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, to
     if "img" in probs:
         per_mod["img"] = probs["img"]
         if "pts" in probs and camera is not None:
-            # The ungated point probabilities: an object the image judged absent still moves by its LiDAR.
-            pts_probs = torch.sigmoid(prev_masks["pts"].detach().float())
-            motion = image_motion(prev_points, pts_probs, per_mod["pts"], T, points, camera.K, camera.camera_to_lidar,
+            motion = image_motion(prev_points, probs["pts"], per_mod["pts"], T, points, camera.K, camera.camera_to_lidar,
                                   prev_image=probs["img"], image_size=camera.image_size)
             per_mod["img"] = warp_image_probs(probs["img"], motion, camera.image_size)
     B = next(iter(per_mod.values())).shape[0] if per_mod else 0
