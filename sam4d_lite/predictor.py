@@ -245,7 +245,7 @@ class SAM4DPredictor:
             res = obj.results[frame_idx]
             for m in self.modalities:
                 mp = call.by_modality.get(m)
-                if mp is not None and (mp.mask is not None or (mp.points is None and mp.box is None)):
+                if mp is not None and mp.mask is not None:
                     continue  # a given mask stays as given
                 if mp is None and res.object_score[m] <= 0:
                     continue  # judged absent there: nothing to refine
