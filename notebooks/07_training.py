@@ -50,9 +50,13 @@ plt = nb.matplotlib()
 # the model learns that an object can be missing from one stream) and augments the whole clip
 # consistently: a LiDAR rotation about z and flips move the poses and the camera extrinsic with
 # the points, a mirror flips the image too. Image masks are given at the model's resolution S x S.
+# Two thresholds: `min_pixels` / `min_points` make an object a target on the first frame (large
+# enough to be prompted there), `visible_pixels` / `visible_points` make it present on a frame (its
+# masks are supervised, its object score should say "here"), so a far car is learnt as present.
 nb.section("a training clip")
 S_VIEW = 128  # the lite model's view of a clip, for the pictures (the run below uses S = 64)
-ds = ClipDataset([seq], clip_len=3, max_objects=3, image_size=S_VIEW, min_pixels=100, min_points=20)
+ds = ClipDataset([seq], clip_len=3, max_objects=3, image_size=S_VIEW, min_pixels=100, min_points=20,
+                 visible_pixels=16, visible_points=5)
 rng = np.random.default_rng(0)
 clips = [ds.sample(rng) for _ in range(4)]  # keep the clip with the largest target, for the pictures
 clip = max(clips, key=lambda c: int(c.frames[0].img_gt.sum((1, 2)).max()))
@@ -94,7 +98,7 @@ image = np.asarray(
 sim = T.SimConfig()
 kinds = []
 for o in range(len(clip.obj_ids)):
-    p = T.first_prompt(f0, o, rng, sim, ("img", "pts"), S_VIEW)
+    p = T.first_prompt(f0, o, rng, sim, ("img", "pts"), S_VIEW, clip.categories[o])
     ((m, mp),) = p.by_modality.items()
     kinds.append(
         {

@@ -7,8 +7,8 @@ model's input (``FrameInput``) with each object's ground truth in both modalitie
 Target selection (supp. A.2). The data comes from 4D reconstruction, so an object need not be in
 both modalities. Each object slot is filled with an object present in both the camera and the
 LiDAR with probability 0.5, in the camera only with 0.25 and in the LiDAR only with 0.25
-("present" = at least ``min_pixels`` pixels / ``min_points`` points, judged on the clip's first
-frame, so that the object can be prompted there); when a category has no candidate left, the
+(at least ``min_pixels`` pixels / ``min_points`` points, judged on the clip's first frame, so that
+the object can be prompted there); when a category has no candidate left, the
 probabilities are renormalised over the categories that have one. Within a category a "thing"
 (car, pedestrian, cyclist, cone, pole) is preferred with probability ``things_prob``, otherwise a
 stuff instance (a building, a tree, a sidewalk); when the preferred kind is missing the other is
@@ -17,8 +17,11 @@ are never targets: in a street scene that is the road, a mask too easy to teach 
 enough to swamp the losses (the paper likewise leaves out instances near the ground, supp. C.1).
 With ``labels="pseudo"`` (the data engine's output, supp. B) only masklets with
 ``score >= min_score`` and ``volume >= min_volume`` are targets: the paper trains on volume > 10
-and score > 0.3 (supp. C.1). Per frame, a modality in which an object has fewer
-pixels / points than the minimum is marked not present, and gets no mask supervision.
+and score > 0.3 (supp. C.1). Per frame, a modality in which an object has fewer than
+``visible_pixels`` / ``visible_points`` is marked not present: no mask supervision, object score
+target 0. These are lower than the prompting thresholds on purpose: evaluation scores every frame
+an object has a pixel in, and a model taught that a 60-pixel car is "absent" (as it was when one
+threshold served both) never picks that car up when it comes closer.
 
 Augmentations (supp. A.2, Table A1: image hflip and colour jitter; LiDAR rotation about z by up
 to 45 degrees, hflip and vflip) are drawn once per clip and keep every geometric relation exact.
@@ -178,8 +181,8 @@ class ClipFrame:
     """One frame of a clip, augmented; O objects in the order of ``Clip.obj_ids``.
 
     ``img_gt`` (O,S,S) and ``pts_gt`` (O,N) bool masks; ``img_present`` / ``pts_present`` (O,)
-    bool: at least ``min_pixels`` / ``min_points`` in this frame (False = no mask supervision for
-    that modality here). ``boxes`` (M,9) are the frame's 3D boxes in the augmented LiDAR frame.
+    bool: at least ``visible_pixels`` / ``visible_points`` in this frame (False = no mask
+    supervision for that modality here). ``boxes`` (M,9) are the frame's 3D boxes in the augmented LiDAR frame.
     """
 
     input: FrameInput
@@ -235,8 +238,11 @@ class ClipDataset:
       max_objects: most target objects per clip.
       image_size: S, the side of the model's square image and of ``img_gt``.
       camera: the camera to use (the paper trains on the front camera).
-      min_pixels: pixels (at camera resolution) for an object to be present in the image.
-      min_points: LiDAR points for an object to be present in the scan.
+      min_pixels: pixels (at camera resolution) for an object to be a target in the image on the
+        clip's first frame (and to be prompted there).
+      min_points: LiDAR points for the same in the scan.
+      visible_pixels, visible_points: per frame, the pixels / points from which an object counts as
+        present (mask supervision, object-score target 1); default: ``min_pixels`` / ``min_points``.
       max_coverage: instances over this fraction of the first frame's image or points (the road)
         are never targets.
       augment: apply the augmentations of the module docstring.
@@ -262,9 +268,12 @@ class ClipDataset:
                  min_volume: float = 10.0, things_prob: float = 0.75,
                  exclude_classes: tuple[str, ...] = ("road", "lane_marking", "sidewalk", "curb", "terrain"),
                  category_probs: tuple[float, float, float] = (0.5, 0.25, 0.25), seed: int = 0,
-                 cache_size: int = 4):
+                 cache_size: int = 4, visible_pixels: int | None = None, visible_points: int | None = None):
+        visible_pixels = min_pixels if visible_pixels is None else visible_pixels
+        visible_points = min_points if visible_points is None else visible_points
         for name, v, lo in (("clip_len", clip_len, 1), ("max_objects", max_objects, 1), ("image_size", image_size, 1),
                             ("min_pixels", min_pixels, 1), ("min_points", min_points, 1),
+                            ("visible_pixels", visible_pixels, 1), ("visible_points", visible_points, 1),
                             ("cache_size", cache_size, 1)):
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
                 raise ValueError(f"`{name}` must be an integer >= {lo}, got {v!r}")
@@ -283,6 +292,7 @@ class ClipDataset:
         self.clip_len, self.max_objects, self.image_size = int(clip_len), int(max_objects), int(image_size)
         self.camera, self.labels, self.augment = camera, labels, bool(augment)
         self.min_pixels, self.min_points, self.max_coverage = int(min_pixels), int(min_points), float(max_coverage)
+        self.visible_pixels, self.visible_points = int(visible_pixels), int(visible_points)
         self.max_rotation_deg, self.flip_prob, self.color_jitter = float(max_rotation_deg), float(flip_prob), float(color_jitter)
         self.min_score, self.min_volume, self.things_prob = float(min_score), float(min_volume), float(things_prob)
         self.category_probs = probs / probs.sum()
@@ -464,6 +474,6 @@ class ClipDataset:
                          image=aug.image(np.asarray(fr.images[self.camera])), camera_name=self.camera,
                          K=K, camera_to_lidar=c2l)
         return ClipFrame(input=inp, img_gt=torch.from_numpy(img_gt), pts_gt=torch.from_numpy(pts_gt),
-                         img_present=torch.from_numpy(npix >= self.min_pixels),
-                         pts_present=torch.from_numpy(pts_gt.sum(axis=1) >= self.min_points),
+                         img_present=torch.from_numpy(npix >= self.visible_pixels),
+                         pts_present=torch.from_numpy(pts_gt.sum(axis=1) >= self.visible_points),
                          boxes=aug.boxes(fr.boxes))

@@ -345,9 +345,10 @@ def run_interactive(predictor, seqs, camera, mode: str, max_prompted: int = 4, t
     ``threshold``, until the budget is spent. Rows: the scores after k prompted frames
     (k = 1..max_prompted; unprompted frames only are scored, as DAVIS).
 
-    The objects of a sequence are tracked together (the predictor batches them; each object's
-    result depends only on its own prompts and memory, so this equals one object at a time,
-    ``test_batched_objects_equal_one_at_a_time``) and each gets its own prompts.
+    The objects of a sequence are tracked together, as in ``semi``, and each gets its own prompts.
+    Without the predictor's ``non_overlap`` an object's result depends only on its own prompts and
+    memory, and this equals one object at a time (``test_interactive_objects_together_score_as_one_at_a_time``);
+    with it (the default) objects tracked together do not share a pixel or a point.
     """
     from tqdm import tqdm
 
@@ -495,7 +496,7 @@ def run_all(args) -> dict:
 
     quiet = args.quiet
     seqs_raw = load_sequences(args.data, args.split, args.frames, args.max_sequences, progress=not quiet)
-    full = build_predictor(args.checkpoint, "sam4d", args.device)
+    full = build_predictor(args.checkpoint, "sam4d", args.device, not args.allow_overlap)
 
     def sel(raw):
         if args.lidar_scope == "model":  # one scope for every model compared: the full model's grid
@@ -536,7 +537,7 @@ def run_all(args) -> dict:
         if path is None:
             notes.append(f"{v}: no checkpoint (train with --variant {v}, pass --checkpoint-{v})")
             continue
-        pred = build_predictor(str(path), v, args.device)
+        pred = build_predictor(str(path), v, args.device, not args.allow_overlap)
         single[v] = pred
         rows.append(semi_mask(pred, seqs, v))
     proj_pred = single.get("camera-only", full)
@@ -550,7 +551,7 @@ def run_all(args) -> dict:
     rows = [semi_mask(full, nus, "zero-shot")]
     path, note = _variant_path(args, "nuscenes"), None
     if path is not None:
-        rows.append(semi_mask(build_predictor(str(path), "sam4d", args.device), nus, "fine-tuned"))
+        rows.append(semi_mask(build_predictor(str(path), "sam4d", args.device, not args.allow_overlap), nus, "fine-tuned"))
     else:
         note = "fine-tuned: no checkpoint (train --init the shipped model --split train-nuscenes)"
     add("generalization", "Generalisation to the nuscenes-like preset (first-frame mask)", "Table 3", rows,
@@ -561,7 +562,7 @@ def run_all(args) -> dict:
                  paper_key="high-res")]
     path, note = _variant_path(args, "low-res"), None
     if path is not None:
-        lo = build_predictor(str(path), "sam4d", args.device)
+        lo = build_predictor(str(path), "sam4d", args.device, not args.allow_overlap)
         rows.insert(0, dict(semi_mask(lo, seqs, f"{lo.model.config.image_size}px / {lo.model.config.voxel_size} m"),
                             paper_key="low-res"))
     else:
@@ -569,10 +570,10 @@ def run_all(args) -> dict:
     add("resolution", "Input resolution (first-frame mask)", "Table 5", rows, "variant", note)
 
     # Table 6: ego-motion in memory attention; and our additions switched off at test time.
-    no_ego = build_predictor(args.checkpoint, "no-ego", args.device)
+    no_ego = build_predictor(args.checkpoint, "no-ego", args.device, not args.allow_overlap)
     rows = [semi_mask(no_ego, seqs, "no-ego"),
             dict(mask_row, variant="sam4d")]
-    no_carry = build_predictor(args.checkpoint, "sam4d", args.device)
+    no_carry = build_predictor(args.checkpoint, "sam4d", args.device, not args.allow_overlap)
     no_carry.model.config.carry_masks = False
     rows.append(semi_mask(no_carry, seqs, "no mask carry"))
     add("ego_motion", "Ego-motion in memory attention (first-frame mask)", "Table 6", rows, "variant",
@@ -705,12 +706,11 @@ numbers of this run. What to keep in mind when reading them:
 - The ablation models (camera-only, LiDAR-only, fine-tuned, low resolution) are not trained from
   scratch as the paper's are: each starts from the full model's weights (`train --init`) and trains
   for 80-100 more steps in its own setting. They have seen more steps than the full model, which
-  favours them (the low-resolution row beats the full one on image mIoU for this reason, and the
-  LiDAR-only model's extra LiDAR steps put it ahead on LiDAR).
-- Online interactive segmentation gets worse with more prompted frames here, the opposite of
-  Fig. 6, while offline improves: a correction prompted mid-propagation (three clicks on a frame
-  under 0.75 IoU, with the drifting mask as the dense prompt) tends to give a worse start for the
-  frames after it than the carried mask did. An open question for the next round.
+  favours them wherever a row beats the full model by a few points.
+- Offline and online interactive segmentation (Fig. 6) differ in when a correction comes: offline
+  sees the whole propagation and prompts its worst frame, then propagates again; online prompts
+  a frame under 0.75 IoU as the stream reaches it, with that frame's drifting mask as the dense
+  prompt, so a correction also sets the start of every frame after it.
 - The synthetic streets are cleaner than Waymo (exact calibration, no motion blur or rolling
   shutter, true labels instead of pseudo-labels), which favours the LiDAR branch and cross-modal
   box prompts; and the object count is small (18), so a few points between rows is within the
@@ -742,7 +742,7 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
             for s in tqdm(sp.seeds[: max_sequences or 8], desc=f"generating {sp.name} split", disable=not progress)]
 
 
-def build_predictor(checkpoint: str | None, variant: str, device: str):
+def build_predictor(checkpoint: str | None, variant: str, device: str, non_overlap: bool = True):
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
@@ -753,13 +753,13 @@ def build_predictor(checkpoint: str | None, variant: str, device: str):
         cfg.use_ego_motion = False
     model = SAM4DLite(cfg)
     model.load_state_dict(ckpt["model"])
-    return SAM4DPredictor(model, device=device)
+    return SAM4DPredictor(model, device=device, non_overlap=non_overlap)
 
 
 def evaluate(args) -> dict:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     seqs_raw = load_sequences(args.data, args.split, args.frames, args.max_sequences, progress=not args.quiet)
-    predictor = build_predictor(args.checkpoint, args.variant, args.device)
+    predictor = build_predictor(args.checkpoint, args.variant, args.device, not args.allow_overlap)
     if args.lidar_scope == "model":
         seqs_raw = [within_lidar_range(s, predictor.model.config.point_range) for s in seqs_raw]
     seqs = [(s, select_objects(s, args.camera, args.min_pixels, args.min_points, args.max_objects)) for s in seqs_raw]
@@ -800,6 +800,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--min-pixels", type=int, default=100)
     p.add_argument("--min-points", type=int, default=20)
     p.add_argument("--device", default="cpu")
+    p.add_argument("--allow-overlap", action="store_true",
+                   help="track each object as if alone (default: objects tracked together share no pixel or point)")
     p.add_argument("--lidar-scope", choices=("model", "sensor"), default="model",
                    help="score LiDAR points inside the model's voxel grid (default) or every point of the sensor")
     p.add_argument("--max-prompted", type=int, default=4, help="offline/online: prompted frames budget")

@@ -94,20 +94,28 @@ class SAM4DPredictor:
       device: where to run it ("cpu" or "cuda").
       bank_cls: the memory bank class of each object (subclass ``MemoryBank`` to prototype a new
         memory rule, e.g. another ``select``; notebook 09 does).
+      non_overlap: objects tracked together do not share a pixel or a point (SAM2's
+        ``non_overlap_masks``, ``non_overlapping``): on a propagated frame only the object with
+        the highest logit keeps a cell or point. The constrained masks are what is stored, carried
+        and put in memory, so two neighbouring cars that start to merge are pulled apart on the next
+        frame. False: each object is tracked as if it were alone.
     """
 
-    def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank):
+    def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
+                 non_overlap: bool = True):
         self.bank_cls = bank_cls
+        self.non_overlap = bool(non_overlap)
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.modalities = model.modalities
 
     @classmethod
-    def from_checkpoint(cls, path: str | Path | None = None, device: str = "cpu") -> "SAM4DPredictor":
-        """Load a checkpoint written by ``sam4d_lite.train`` (the shipped one when ``path`` is None)."""
+    def from_checkpoint(cls, path: str | Path | None = None, device: str = "cpu", **kwargs) -> "SAM4DPredictor":
+        """Load a checkpoint written by ``sam4d_lite.train`` (the shipped one when ``path`` is None);
+        ``kwargs`` go to the constructor."""
         from .checkpoint import load_model
 
-        return cls(load_model(path or DEFAULT_CHECKPOINT, device=device), device=device)
+        return cls(load_model(path or DEFAULT_CHECKPOINT, device=device), device=device, **kwargs)
 
     # ------------------------------------------------------------------------------ state
     def init_state(self, sequence, camera: str = "FRONT", cache_size: int = 8) -> InferenceState:
@@ -353,8 +361,27 @@ class SAM4DPredictor:
             if todo:
                 prompts = self._carried(state, t - step, todo, frame)
                 out = self.model.track_step(frame, prompts, [o.bank.select(t, reverse) for o in todo])
+                if self.non_overlap:
+                    out.masks = {m: non_overlapping(lg, out.object_score[m] > 0) for m, lg in out.masks.items()}
                 entries = self.model.encode_memory(frame, out, is_prompted=False)
                 for b, (obj, entry) in enumerate(zip(todo, entries)):
                     obj.bank.add(entry)
                     obj.results[t] = self._result(out, b, is_prompted=False)
             yield self._frame_outputs(state, t)
+
+
+def non_overlapping(logits: torch.Tensor, present: torch.Tensor) -> torch.Tensor:
+    """B objects' logits (B, ...) with every cell / point left positive for at most one object.
+
+    Among the objects judged present (``present`` (B,) bool; an absent one's output is
+    ``NO_OBJ_LOGIT`` anyway and does not compete), the one with the highest logit keeps each
+    element; the others' logits there are clamped to at most -10 (SAM2's
+    ``_apply_non_overlapping_constraints``). Absent objects are returned unchanged.
+    """
+    if logits.shape[0] < 2 or int(present.sum()) < 2:
+        return logits
+    contest = logits.masked_fill(~present.view(-1, *[1] * (logits.ndim - 1)), float("-inf"))
+    winner = contest.argmax(dim=0, keepdim=True)
+    keep = torch.arange(logits.shape[0], device=logits.device).view(-1, *[1] * (logits.ndim - 1)) == winner
+    keep = keep | ~present.view(-1, *[1] * (logits.ndim - 1))
+    return torch.where(keep, logits, logits.clamp(max=-10.0))

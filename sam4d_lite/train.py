@@ -15,8 +15,10 @@ One step is one 8-frame clip with up to 6 objects, tracked frame by frame as at 
   positive — and come with the previous mask logits as a dense prompt, as SAM and SAM2 do.
 - Losses as SAM2's: focal (x20) + dice (x1) on masks, L1 between predicted and actual IoU (x1),
   object-score cross-entropy (x1). With several candidates only the best one's mask loss
-  backpropagates; a modality where the object is absent gets no mask or IoU supervision, only
-  the object-score target 0. Beyond the paper, the depth distribution that lifts image tokens
+  backpropagates, while the IoU head learns every candidate's IoU (SAM2's ``supervise_all_iou``;
+  trained on the best one alone its other outputs are free, and picking the argmax among them was
+  measured no better than always taking the first candidate). A modality where the object is
+  absent gets no mask or IoU supervision, only the object-score target 0. Beyond the paper, the depth distribution that lifts image tokens
   (UMPE) gets an auxiliary cross-entropy to the depth of the LiDAR points that project into each
   token (``depth_weight``); the data has LiDAR, so the lifting need not be guessed.
 - AdamW + OneCycleLR (cosine, pct_start 0.4, initial lr = max/10) + gradient clipping (Table A1),
@@ -164,14 +166,14 @@ def step_loss(model: SAM4DLite, out: TrackOutput, frame, feats, w: LossWeights) 
         mask_loss = w.focal * focal + w.dice * dl
         best = mask_loss.argmin(dim=1)  # only the best candidate backpropagates
         ar = torch.arange(len(best))
-        with torch.no_grad():
-            actual = soft_iou(logits[ar, best] > 0, target.bool())
-        iou_l = (out.iou[m][ar, best] - actual).abs()
+        with torch.no_grad():  # every candidate's true IoU: the IoU head must rank them (SAM2's supervise_all_iou)
+            actual = soft_iou(logits > 0, tgt.bool())  # (O, K)
+        iou_l = (out.iou[m] - actual).abs().mean(dim=1)
         score_l = F.binary_cross_entropy_with_logits(out.object_score[m], present, reduction="none")
         per_obj = present * (mask_loss[ar, best] + w.iou * iou_l) + w.score * score_l
         total = total + per_obj.mean()
         parts[f"{m}_mask"] = float((present * mask_loss[ar, best].detach()).sum() / present.sum().clamp(min=1))
-        parts[f"{m}_iou"] = float((present * actual).sum() / present.sum().clamp(min=1))
+        parts[f"{m}_iou"] = float((present * actual[ar, best]).sum() / present.sum().clamp(min=1))
     return total, parts
 
 
@@ -214,8 +216,15 @@ class SimConfig:
     carry_drop: float = 0.2
 
 
-def first_prompt(clip_frame, o: int, rng: np.random.Generator, sim: SimConfig, modalities, S: int) -> ObjectPrompt:
-    present = [m for m in modalities if bool((clip_frame.img_present if m == "img" else clip_frame.pts_present)[o])]
+CATEGORY_MODALITIES = {"both": ("img", "pts"), "img": ("img",), "pts": ("pts",)}
+
+
+def first_prompt(clip_frame, o: int, rng: np.random.Generator, sim: SimConfig, modalities, S: int,
+                 category: str = "both") -> ObjectPrompt:
+    """Object o's first prompt, in one of the modalities its ``category`` (``Clip.categories``: where
+    it was large enough to be a target) allows and it is present in."""
+    present = [m for m in modalities if m in CATEGORY_MODALITIES[category]
+               and bool((clip_frame.img_present if m == "img" else clip_frame.pts_present)[o])]
     if not present:
         present = [m for m in modalities]
     m = present[rng.integers(len(present))]
@@ -316,7 +325,8 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
             logs["depth"] = logs.get("depth", 0.0) + float(d.detach())
         memories = [b.select(t) for b in banks]
         if t == 0:
-            prompts = [first_prompt(cf, o, rng, sim, model.modalities, cfg.image_size) for o in range(O)]
+            prompts = [first_prompt(cf, o, rng, sim, model.modalities, cfg.image_size, clip.categories[o])
+                       for o in range(O)]
             single = all(sum(len(p.points) for p in pr.by_modality.values() if p.points is not None) == 1 and
                          all(p.box is None and p.mask is None for p in pr.by_modality.values()) for pr in prompts)
             out = model.track_step(feats, prompts, memories, multimask=single)
@@ -383,8 +393,10 @@ class TrainConfig:
     split: str = "train"  # generated when --data is not given; "train-nuscenes" for Table 3's fine-tuning
     image_size: int = 256
     voxel_size: float = 0.0  # 0: the model config's (the resolution ablation, Table 5, sets both)
-    min_pixels: int = 100
+    min_pixels: int = 100  # a target on the clip's first frame, promptable there (as evaluate selects)
     min_points: int = 20
+    visible_pixels: int = 16  # present on a frame: one stride-4 cell of the 256 model image
+    visible_points: int = 5
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
 
@@ -493,7 +505,8 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         train_seconds = float(state.get("train_seconds", 0.0))
     seqs = prepare_sequences(pseudo_dir if labels == "pseudo" else data, out_dir.parent / "data_cache", tc, labels)
     ds = ClipDataset(seqs, clip_len=tc.clip_len, max_objects=tc.max_objects, image_size=model.config.image_size,
-                     labels=labels, seed=tc.seed, min_pixels=tc.min_pixels, min_points=tc.min_points)
+                     labels=labels, seed=tc.seed, min_pixels=tc.min_pixels, min_points=tc.min_points,
+                     visible_pixels=tc.visible_pixels, visible_points=tc.visible_points)
     csv_path = out_dir / "train_log.csv"
     log_cols = ["step", "lr", "loss", "img_mask", "img_iou", "pts_mask", "pts_iou", "depth", "sec_per_step"]
     if rank == 0 and (start == 0 or not csv_path.is_file()):

@@ -308,6 +308,24 @@ def test_presence_flags_and_targets_follow_the_first_frame():
     assert not clip.frames[3].img_gt[o].any()
 
 
+def test_visibility_thresholds_set_presence_but_not_the_targets():
+    # The car with 3 pixels (id 32) is a LiDAR-only target, and the pedestrian with 2 points (id 20)
+    # a camera-only one, by the prompting thresholds; with lower visibility thresholds each is
+    # present (supervised) in the other modality too.
+    low = dataset(visible_pixels=2, visible_points=1)
+    assert low.candidates(0, 0) == dataset().candidates(0, 0)
+    for i in range(20):
+        clip = low.sample(np.random.default_rng(i))
+        for o, oid in enumerate(clip.obj_ids):
+            for t, cf in enumerate(clip.frames):
+                npix, npts = brute_force_counts(SEQ.frames[clip.start + t], oid)
+                assert bool(cf.img_present[o]) == (npix >= 2) and bool(cf.pts_present[o]) == (npts >= 1)
+            if oid == 32 and clip.start == 0:
+                assert clip.categories[o] == "pts" and clip.frames[0].img_present[o]
+            if oid == 20 and clip.start == 0:
+                assert clip.categories[o] == "img" and clip.frames[0].pts_present[o]
+
+
 def test_max_objects_and_fallback_to_categories_with_candidates():
     ds = dataset(max_objects=3)
     rng = np.random.default_rng(0)
@@ -430,7 +448,8 @@ def test_sequence_folder_gives_the_same_clips_as_memory(generated, tmp_path):
 
 @pytest.mark.parametrize("kw, word", [
     ({"clip_len": 0}, "clip_len"), ({"max_objects": 0}, "max_objects"), ({"image_size": -8}, "image_size"),
-    ({"min_pixels": 0}, "min_pixels"), ({"things_prob": 1.5}, "things_prob"), ({"labels": "gt"}, "labels"),
+    ({"min_pixels": 0}, "min_pixels"), ({"visible_points": 0}, "visible_points"), ({"things_prob": 1.5}, "things_prob"),
+    ({"labels": "gt"}, "labels"),
     ({"max_coverage": 2.0}, "max_coverage"), ({"category_probs": (1, 0)}, "category_probs"),
     ({"camera": "BACK"}, "camera"), ({"clip_len": 5}, "'tiny'"), ({"labels": "pseudo"}, "masklets"),
 ])

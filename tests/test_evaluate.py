@@ -119,10 +119,11 @@ def test_all_writes_every_table_and_the_findings(setup, tmp_path):
 @pytest.mark.parametrize("mode", ["offline", "online"])
 def test_interactive_objects_together_score_as_one_at_a_time(setup, mode):
     """run_interactive tracks a sequence's objects together; each object's figures must be those of
-    running it alone (mIoU is a mean over objects, so the mean of the single runs)."""
+    running it alone (mIoU is a mean over objects, so the mean of the single runs) when objects do
+    not interact (``non_overlap=False``)."""
     _, seq = setup
     torch.manual_seed(0)
-    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()), non_overlap=False)
     objs = E.select_objects(seq, min_pixels=20, min_points=5)[:3]
     assert len(objs) >= 2
     together = E.run_interactive(pred, [(seq, objs)], "FRONT", mode, max_prompted=2, threshold=0.99, progress=False)

@@ -110,3 +110,22 @@ def test_lidar_box_prompt_lifts_bev_corners(seq):
     assert c.shape == (2, 3) and float(c[0, 2]) in (-1.0, 0.5)
     c = lidar_box_corners(torch.tensor([[10.0, 10.0], [11.0, 11.0]]), pts)
     assert float(c[0, 2]) == 0.0
+
+
+def test_a_given_image_mask_becomes_cells_by_their_covered_fraction():
+    from types import SimpleNamespace
+
+    from sam4d_lite.model import MASK_CELL_COVER, mask_to_logits
+
+    rng = np.random.default_rng(0)
+    mask = torch.zeros(64, 64)
+    mask[:, 5:8] = 1  # a pole 3 pixels wide: 3/4 of cell column 1
+    mask[:, 22:24] = 1  # 2 pixels: 1/2 of cell column 5
+    mask[:, 40] = 1  # 1 pixel: 1/4 of cell column 10
+    mask[rng.random((64, 64)) < 0.05] = 1
+    frame = SimpleNamespace(image=SimpleNamespace(s4=torch.zeros(1, 1, 16, 16)), points=torch.zeros(1, 3))
+    logits = mask_to_logits("img", mask, frame)
+    cover = mask.numpy().reshape(16, 4, 16, 4).mean(axis=(1, 3))  # the definition: each cell's covered fraction
+    np.testing.assert_array_equal(logits.numpy() > 0, cover >= MASK_CELL_COVER)
+    assert (logits[:, 1] > 0).all() and (logits[:, 5] > 0).all() and not (logits[:, 10] > 0).all()
+    np.testing.assert_array_equal(mask_to_logits("pts", torch.tensor([1.0, 0.0]), frame).numpy(), [10.0, -10.0])

@@ -222,3 +222,49 @@ def test_a_click_on_a_tracked_frame_refines_a_single_mask(seq, monkeypatch):
     calls.clear()
     pred.add_new_points_or_box(state, 1, oid, points=[[u, v]], labels=[1], clear_old_points=False)
     assert calls == [False]
+
+
+def test_non_overlapping_matches_a_plain_loop():
+    from sam4d_lite.predictor import non_overlapping
+
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(4, 6, 5, generator=g) * 8
+    present = torch.tensor([True, False, True, True])
+    got = non_overlapping(logits, present)
+    want = logits.clone()
+    for i in range(6):
+        for j in range(5):
+            best = max((b for b in range(4) if present[b]), key=lambda b: float(logits[b, i, j]))
+            for b in range(4):
+                if present[b] and b != best:
+                    want[b, i, j] = min(float(logits[b, i, j]), -10.0)
+    torch.testing.assert_close(got, want)
+    assert ((got[present] > 0).sum(0) <= 1).all()  # one present owner at most
+    torch.testing.assert_close(non_overlapping(logits, torch.tensor([True, False, False, False])), logits)
+
+
+@pytest.mark.parametrize("non_overlap", [True, False])
+def test_objects_tracked_together_share_no_point(seq, non_overlap):
+    torch.manual_seed(0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()), non_overlap=non_overlap)
+    state = pred.init_state(seq)
+    inst = seq.frames[0].instance_maps["FRONT"]
+    ids, counts = np.unique(inst[inst > 0], return_counts=True)
+    for oid in ids[np.argsort(-counts)][:3]:
+        v, u = np.argwhere(inst == oid)[0]
+        pred.add_new_points_or_box(state, 0, int(oid), points=[[float(u), float(v)]], labels=[1])
+    shared = 0
+    for t, obj_ids, out in pred.propagate_in_video(state):
+        if t == 0:
+            continue
+        for m, lg in out.items():
+            if m == "pts":
+                shared += int(((lg > 0).sum(0) > 1).sum())
+            else:  # image logits are upsampled from stride 4: compare the stored stride-4 cells
+                cells = torch.stack([state.objects[o].results[t].logits[m].float() for o in obj_ids])
+                scores = torch.tensor([state.objects[o].results[t].object_score[m] for o in obj_ids])
+                shared += int(((cells[scores > 0] > 0).sum(0) > 1).sum())
+    if non_overlap:
+        assert shared == 0
+    else:
+        assert shared > 0, "the untrained model's masks overlap, else this test would be vacuous"

@@ -181,3 +181,53 @@ def test_drop_carry_empties_one_modality_of_two():
     assert dropped[-1].by_modality["pts"].mask.all()  # one modality: nothing to drop
     assert prompts[0].by_modality["img"].mask.all()  # the inputs are left alone
     assert drop_carry(prompts, np.random.default_rng(0), 0.0) is prompts
+
+
+def _pts_step(present: bool, logits: torch.Tensor, gt: torch.Tensor, iou_pred: torch.Tensor):
+    """step_loss on one LiDAR object with the given candidates (1, K, N), by hand-made inputs."""
+    from types import SimpleNamespace
+
+    from sam4d_lite.model import TrackOutput
+
+    model = SimpleNamespace(modalities=("pts",), config=SimpleNamespace(image_size=8))
+    frame = SimpleNamespace(pts_present=torch.tensor([present]), pts_gt=gt[None])
+    feats = SimpleNamespace(lidar=SimpleNamespace(point_valid=torch.ones(gt.shape[0], dtype=torch.bool)))
+    out = TrackOutput(masks={"pts": logits[:, 0]}, all_masks={"pts": logits}, iou={"pts": iou_pred},
+                      best={"pts": torch.zeros(1, dtype=torch.long)}, object_score={"pts": torch.zeros(1)},
+                      obj_ptr={})
+    return T.step_loss(model, out, frame, feats, T.LossWeights(focal=0.0, dice=0.0, iou=1.0, score=0.0))
+
+
+def test_iou_head_learns_every_candidate():
+    gt = torch.tensor([True, True, False, False])
+    # candidate 0: points {0} (IoU 1/2), 1: {0, 1} (IoU 1), 2: {0, 1, 2, 3} (IoU 1/2)
+    logits = torch.tensor([[[5.0, -5, -5, -5], [5, 5, -5, -5], [5, 5, 5, 5]]])
+    iou_pred = torch.tensor([[0.9, 0.2, 0.4]], requires_grad=True)
+    loss, parts = _pts_step(True, logits, gt, iou_pred)
+    actual = torch.tensor([0.5, 1.0, 0.5])
+    torch.testing.assert_close(loss, (iou_pred[0].detach() - actual).abs().mean())
+    loss.backward()
+    assert (iou_pred.grad != 0).all(), "every candidate's IoU gets a gradient, not only the best mask's"
+    assert parts["pts_iou"] == 0.5  # the logged IoU is the best mask's (mask weights 0: all tie, the first)
+    iou_pred.grad = None
+    loss, _ = _pts_step(False, logits, gt, iou_pred)  # absent: no IoU supervision
+    assert float(loss.detach()) == 0.0
+
+
+def test_first_prompt_stays_in_the_modalities_of_its_category():
+    from types import SimpleNamespace
+
+    from sam4d_lite.model import FrameInput
+
+    pts = torch.randn(50, 3).numpy()
+    cf = SimpleNamespace(img_present=torch.tensor([True]), pts_present=torch.tensor([True]),
+                         img_gt=torch.zeros(1, 8, 8, dtype=torch.bool), pts_gt=torch.zeros(1, 50, dtype=torch.bool),
+                         input=FrameInput(0, np.eye(4), pts))
+    cf.img_gt[0, 2:5, 2:5] = True
+    cf.pts_gt[0, :10] = True
+    sim = T.SimConfig()
+    for cat, allowed in (("img", {"img"}), ("pts", {"pts"}), ("both", {"img", "pts"})):
+        seen = set()
+        for i in range(40):
+            seen |= set(T.first_prompt(cf, 0, np.random.default_rng(i), sim, ("img", "pts"), 8, cat).by_modality)
+        assert seen == allowed, cat
