@@ -43,6 +43,7 @@ from .geometry import project, relative_pose, transform_points
 from .prompts import ModalityPrompt, ObjectPrompt
 
 CARRY_VOXEL = 0.5  # metres: LiDAR rescans a surface a few tens of cm away from its last samples
+CARRY_MIN_PROB = 1e-2  # previous point probabilities up to this carry nothing
 MIN_WARP_POINTS = 3  # object points (in front of the camera) needed to fit the image warp
 MIN_AGREEMENT = 0.5  # fraction of those points inside the previous image mask for the warp to be trusted
 SCALE_RANGE = (0.67, 1.5)  # an object's apparent size changes by far less between two frames at 10 Hz
@@ -57,31 +58,38 @@ def _keys(cells: torch.Tensor) -> torch.Tensor:
 
 
 def carry_points(prev_points: torch.Tensor, prev_probs: torch.Tensor, T_t_from_prev: torch.Tensor | None,
-                 points: torch.Tensor, voxel: float = CARRY_VOXEL) -> torch.Tensor:
+                 points: torch.Tensor, voxel: float = CARRY_VOXEL, min_prob: float = CARRY_MIN_PROB) -> torch.Tensor:
     """Per-point probabilities of B objects carried from the previous scan to the current one.
 
     ``prev_points`` (N', 3) and ``prev_probs`` (B, N') on the previous frame; ``T_t_from_prev``
     (4, 4) moves previous LiDAR coordinates into the current ones (None: no ego-motion, the
     Table 6 ablation); ``points`` (N, 3) the current scan. Returns (B, N): for each current point,
     the max over moved previous points in the 3x3x3 cells of size ``voxel`` around it (0 if none).
+    Previous probabilities at or below ``min_prob`` count as 0 (a background point's sigmoid is
+    about 1e-4, not a mask); what makes this fast: only the few cells an object occupies are
+    spread to their 26 neighbours and looked up, not every cell of the scan.
     """
     if prev_probs.ndim != 2 or prev_probs.shape[1] != prev_points.shape[0]:
         raise ValueError(f"prev_probs must be (B, {prev_points.shape[0]}), got {tuple(prev_probs.shape)}")
     B = prev_probs.shape[0]
-    moved = prev_points.double() if T_t_from_prev is None else transform_points(T_t_from_prev.double(),
-                                                                                  prev_points.double())
-    keys = _keys(torch.floor(moved / voxel).long())
-    uniq, inv = torch.unique(keys, return_inverse=True)
-    cell_max = torch.zeros(B, len(uniq), dtype=prev_probs.dtype, device=prev_probs.device)
-    cell_max = cell_max.scatter_reduce(1, inv[None].expand(B, -1), prev_probs, "amax", include_self=True)
-    cur = torch.floor(points.double() / voxel).long()
     out = torch.zeros(B, points.shape[0], dtype=prev_probs.dtype, device=prev_probs.device)
-    for off in _OFFSETS.to(cur.device):
-        k = _keys(cur + off)
-        j = torch.searchsorted(uniq, k).clamp(max=len(uniq) - 1)
-        hit = uniq[j] == k
-        if hit.any():
-            out[:, hit] = torch.maximum(out[:, hit], cell_max[:, j[hit]])
+    keep = (prev_probs > min_prob).any(0)
+    if not keep.any():
+        return out
+    src, probs = prev_points[keep].double(), prev_probs[:, keep]
+    moved = src if T_t_from_prev is None else transform_points(T_t_from_prev.double(), src)
+    cells = torch.floor(moved / voxel).long()
+    offsets = _OFFSETS.to(cells.device)
+    # Each occupied cell spread to its 27-neighbourhood: a current point in any of them sees it.
+    keys = _keys((cells[None] + offsets[:, None]).reshape(-1, 3))
+    uniq, inv = torch.unique(keys, return_inverse=True)
+    vals = probs.masked_fill(probs <= min_prob, 0).repeat(1, len(offsets))
+    table = torch.zeros(B, len(uniq), dtype=prev_probs.dtype, device=prev_probs.device)
+    table = table.scatter_reduce(1, inv[None].expand(B, -1), vals, "amax", include_self=True)
+    k = _keys(torch.floor(points.double() / voxel).long())
+    j = torch.searchsorted(uniq, k).clamp(max=len(uniq) - 1)
+    hit = uniq[j] == k
+    out[:, hit] = table[:, j[hit]]
     return out
 
 

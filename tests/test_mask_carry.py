@@ -35,9 +35,11 @@ def test_carry_points_matches_brute_force():
     probs = torch.rand(2, 300, generator=g)
     cur = torch.rand(200, 3, generator=g) * 6 - 3
     T = _pose(0.3, [0.7, -0.2, 0.05])
+    probs[:, ::7] = 1e-3  # at or below min_prob: carried as 0
     for TT in (T, None):
-        got = carry_points(prev, probs, TT, cur, voxel=0.5)
-        assert torch.allclose(got, _reference(prev, probs, TT, cur, 0.5))
+        got = carry_points(prev, probs, TT, cur, voxel=0.5, min_prob=1e-2)
+        assert torch.allclose(got, _reference(prev, probs.masked_fill(probs <= 1e-2, 0), TT, cur, 0.5))
+    assert carry_points(prev, torch.zeros(2, 300), T, cur).eq(0).all()
 
 
 def test_ego_motion_carries_a_static_object_onto_its_new_points():
