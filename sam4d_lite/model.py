@@ -23,6 +23,7 @@ from typing import Callable
 import numpy as np
 import torch
 import torch.nn.functional as F
+import torch.utils.checkpoint
 from torch import nn
 
 from . import geometry
@@ -226,9 +227,19 @@ class SAM4DLite(nn.Module):
         return next(self.parameters()).device
 
     # ------------------------------------------------------------------------------ encoders
-    def encode_frame(self, frame: FrameInput) -> FrameFeatures:
-        """Run the encoders of every modality once and compute the frame's UMPE positions."""
+    def encode_frame(self, frame: FrameInput, recompute: bool = False) -> FrameFeatures:
+        """Run the encoders of every modality once and compute the frame's UMPE positions.
+
+        ``recompute`` (training): the encoders keep no activations for the backward pass and run
+        again during it (activation checkpointing); a clip's frames are all alive until its
+        loss is backpropagated, and their encoder activations are most of a step's memory."""
         dev, cfg = self.device, self.config
+
+        def run(encoder, x):
+            if recompute and torch.is_grad_enabled():
+                return torch.utils.checkpoint.checkpoint(encoder, x, use_reentrant=False)
+            return encoder(x)
+
         L = torch.as_tensor(geometry.check_rigid(frame.lidar_to_world, "lidar_to_world"), dtype=torch.float64)
         points = torch.as_tensor(np.asarray(frame.points), dtype=torch.float32, device=dev)
         if points.ndim != 2 or points.shape[1] != 3 or points.shape[0] == 0:
@@ -245,7 +256,7 @@ class SAM4DLite(nn.Module):
             c2l = torch.as_tensor(geometry.check_rigid(frame.camera_to_lidar, "camera_to_lidar"), dtype=torch.float32)
             K = scale_intrinsics(torch.as_tensor(np.asarray(frame.K), dtype=torch.float32), S / W, S / H)
             camera = CameraGeometry(frame.camera_name, K.to(dev), c2l.to(dev), S, (H, W))
-            image_feats = self.image_encoder(normalize_image(frame.image, S).to(dev))
+            image_feats = run(self.image_encoder, normalize_image(frame.image, S).to(dev))
             h, w = image_feats.s16.shape[-2:]
             pos["img"], uv_norm, xyz_bins, weights = self.umpe.encode_image_tokens(
                 image_feats.s16, camera.K, camera.camera_to_lidar, (S, S))
@@ -254,7 +265,7 @@ class SAM4DLite(nn.Module):
             tokens["img"] = image_feats.s16.flatten(2).transpose(1, 2)
             geo["img"] = TokenGeometry(xyz=xyz_bins, uv_norm=uv_norm, weights=weights)
         if "pts" in self.modalities:
-            lidar_feats = self.lidar_encoder(points)
+            lidar_feats = run(self.lidar_encoder, points)
             xyz = lidar_feats.s16.centres()
             tokens["pts"] = lidar_feats.s16.feats[None]
             pos["pts"] = self.umpe.encode_pts(xyz)[None]

@@ -300,8 +300,10 @@ def drop_carry(prompts: list[ObjectPrompt | None], rng: np.random.Generator, p: 
     return out
 
 
-def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w: LossWeights) -> tuple[torch.Tensor, dict]:
-    """Track one clip with simulated prompts; returns the mean loss over frames and log values."""
+def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w: LossWeights,
+             recompute_encoders: bool = False) -> tuple[torch.Tensor, dict]:
+    """Track one clip with simulated prompts; returns the mean loss over frames and log values.
+    ``recompute_encoders``: activation checkpointing of the encoders (``SAM4DLite.encode_frame``)."""
     cfg = model.config
     O, T = len(clip.obj_ids), len(clip.frames)
     banks = [MemoryBank(max_unprompted=cfg.max_unprompted, max_prompted=cfg.max_prompted) for _ in range(O)]
@@ -318,7 +320,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
     prev = None  # (features, mask logits, object scores) of the previous frame, for the mask carry
 
     for t, cf in enumerate(clip.frames):
-        feats = model.encode_frame(cf.input)
+        feats = model.encode_frame(cf.input, recompute=recompute_encoders)
         if w.depth and "img" in model.modalities:
             d = depth_loss(model, feats, cf.input)
             total = total + w.depth * d
@@ -397,6 +399,7 @@ class TrainConfig:
     min_points: int = 20
     visible_pixels: int = 16  # present on a frame: one stride-4 cell of the 256 model image
     visible_points: int = 5
+    recompute_encoders: bool = False  # activation checkpointing of the encoders: less memory, more time
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
 
@@ -533,7 +536,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         rng = np.random.default_rng((tc.seed, step, rank))
         clip = ds.sample(rng)
         clip.frames = clip.frames[: curriculum_length(step, tc)]
-        loss, logs = run_clip(model, clip, rng, tc.sim, tc.weights)
+        loss, logs = run_clip(model, clip, rng, tc.sim, tc.weights, tc.recompute_encoders)
         opt.zero_grad(set_to_none=True)  # an unused parameter is skipped, the same way after a resume
         loss.backward()
         if world > 1:
@@ -653,6 +656,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-rerun", action="store_true")
     p.add_argument("--carry-drop", type=float, default=SimConfig.carry_drop,
                    help="probability that a tracked object's carried mask is emptied in one modality")
+    p.add_argument("--recompute-encoders", action="store_true",
+                   help="activation checkpointing of the encoders (peak memory down, time per step up)")
     p.add_argument("--export", action="store_true",
                    help="afterwards, ship OUT/last.pt into the package (sam4d_lite/checkpoints/) with its log and curves")
     for f in fields(TrainConfig):
@@ -665,7 +670,7 @@ def main(argv: list[str] | None = None) -> None:
         p.error("--labels takes 'truth' or 'pseudo DIR'")
     tc = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)
                         if f.type in ("int", "float", int, float) and f.name != "image_size"},
-                     variant=a.variant, image_size=a.image_size, split=a.split,
+                     variant=a.variant, image_size=a.image_size, split=a.split, recompute_encoders=a.recompute_encoders,
                      sim=SimConfig(carry_drop=a.carry_drop))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:

@@ -231,3 +231,21 @@ def test_first_prompt_stays_in_the_modalities_of_its_category():
         for i in range(40):
             seen |= set(T.first_prompt(cf, 0, np.random.default_rng(i), sim, ("img", "pts"), 8, cat).by_modality)
         assert seen == allowed, cat
+
+
+def test_recomputed_encoders_give_the_same_loss_and_gradients(seq_dir):
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64))
+    clip = ClipDataset([seq_dir], clip_len=2, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
+    grads = []
+    for recompute in (False, True):
+        model.zero_grad()
+        loss, _ = T.run_clip(model, clip, np.random.default_rng(1), T.SimConfig(), T.LossWeights(),
+                             recompute_encoders=recompute)
+        loss.backward()
+        grads.append((float(loss.detach()), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+    (l0, g0), (l1, g1) = grads
+    assert l0 == pytest.approx(l1, rel=1e-5)
+    assert g0.keys() == g1.keys() and any(n.startswith(("image_encoder", "lidar_encoder")) for n in g0)
+    for n in g0:
+        torch.testing.assert_close(g1[n], g0[n], atol=1e-5, rtol=1e-4, msg=n)
