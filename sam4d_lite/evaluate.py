@@ -496,7 +496,7 @@ def run_all(args) -> dict:
 
     quiet = args.quiet
     seqs_raw = load_sequences(args.data, args.split, args.frames, args.max_sequences, progress=not quiet)
-    full = build_predictor(args.checkpoint, "sam4d", args.device, not args.allow_overlap)
+    full = _predictor(args, args.checkpoint, "sam4d")
 
     def sel(raw):
         if args.lidar_scope == "model":  # one scope for every model compared: the full model's grid
@@ -537,7 +537,7 @@ def run_all(args) -> dict:
         if path is None:
             notes.append(f"{v}: no checkpoint (train with --variant {v}, pass --checkpoint-{v})")
             continue
-        pred = build_predictor(str(path), v, args.device, not args.allow_overlap)
+        pred = _predictor(args, str(path), v)
         single[v] = pred
         rows.append(semi_mask(pred, seqs, v))
     proj_pred = single.get("camera-only", full)
@@ -551,7 +551,7 @@ def run_all(args) -> dict:
     rows = [semi_mask(full, nus, "zero-shot")]
     path, note = _variant_path(args, "nuscenes"), None
     if path is not None:
-        rows.append(semi_mask(build_predictor(str(path), "sam4d", args.device, not args.allow_overlap), nus, "fine-tuned"))
+        rows.append(semi_mask(_predictor(args, str(path), "sam4d"), nus, "fine-tuned"))
     else:
         note = "fine-tuned: no checkpoint (train --init the shipped model --split train-nuscenes)"
     add("generalization", "Generalisation to the nuscenes-like preset (first-frame mask)", "Table 3", rows,
@@ -562,7 +562,7 @@ def run_all(args) -> dict:
                  paper_key="high-res")]
     path, note = _variant_path(args, "low-res"), None
     if path is not None:
-        lo = build_predictor(str(path), "sam4d", args.device, not args.allow_overlap)
+        lo = _predictor(args, str(path), "sam4d")
         rows.insert(0, dict(semi_mask(lo, seqs, f"{lo.model.config.image_size}px / {lo.model.config.voxel_size} m"),
                             paper_key="low-res"))
     else:
@@ -570,10 +570,10 @@ def run_all(args) -> dict:
     add("resolution", "Input resolution (first-frame mask)", "Table 5", rows, "variant", note)
 
     # Table 6: ego-motion in memory attention; and our additions switched off at test time.
-    no_ego = build_predictor(args.checkpoint, "no-ego", args.device, not args.allow_overlap)
+    no_ego = _predictor(args, args.checkpoint, "no-ego")
     rows = [semi_mask(no_ego, seqs, "no-ego"),
             dict(mask_row, variant="sam4d")]
-    no_carry = build_predictor(args.checkpoint, "sam4d", args.device, not args.allow_overlap)
+    no_carry = _predictor(args, args.checkpoint, "sam4d")
     no_carry.model.config.carry_masks = False
     rows.append(semi_mask(no_carry, seqs, "no mask carry"))
     add("ego_motion", "Ego-motion in memory attention (first-frame mask)", "Table 6", rows, "variant",
@@ -756,10 +756,15 @@ def build_predictor(checkpoint: str | None, variant: str, device: str, non_overl
     return SAM4DPredictor(model, device=device, non_overlap=non_overlap)
 
 
+def _predictor(args, checkpoint: str | None, variant: str):
+    """``build_predictor`` with the command line's device and overlap rule."""
+    return build_predictor(checkpoint, variant, args.device, non_overlap=not args.allow_overlap)
+
+
 def evaluate(args) -> dict:
     torch.set_num_threads(max(1, torch.get_num_threads()))
     seqs_raw = load_sequences(args.data, args.split, args.frames, args.max_sequences, progress=not args.quiet)
-    predictor = build_predictor(args.checkpoint, args.variant, args.device, not args.allow_overlap)
+    predictor = _predictor(args, args.checkpoint, args.variant)
     if args.lidar_scope == "model":
         seqs_raw = [within_lidar_range(s, predictor.model.config.point_range) for s in seqs_raw]
     seqs = [(s, select_objects(s, args.camera, args.min_pixels, args.min_points, args.max_objects)) for s in seqs_raw]

@@ -120,17 +120,17 @@ def image_motion(prev_points: torch.Tensor, prev_probs: torch.Tensor, carried: t
     B = prev_probs.shape[0]
     out = prev_probs.new_zeros(B, 3)
     out[:, 0] = 1.0
-    moved = prev_points.double() if T_t_from_prev is None else transform_points(T_t_from_prev.double(),
-                                                                                  prev_points.double())
     K, c2l = K.double(), camera_to_lidar.double()
     for b in range(B):
         obj = prev_probs[b] > 0.5
         cur = carried[b] > 0.5
         if int(obj.sum()) < MIN_WARP_POINTS or not cur.any():
             continue
-        delta = points[cur].double().mean(0) - moved[obj].mean(0)
-        u0, z0 = project(prev_points[obj].double(), K, c2l)
-        u1, z1 = project(moved[obj] + delta, K, c2l)
+        src = prev_points[obj].double()  # only the object's points need moving, not the scan
+        moved = src if T_t_from_prev is None else transform_points(T_t_from_prev.double(), src)
+        delta = points[cur].double().mean(0) - moved.mean(0)
+        u0, z0 = project(src, K, c2l)
+        u1, z1 = project(moved + delta, K, c2l)
         ok = (z0 > 0.1) & (z1 > 0.1)
         if int(ok.sum()) < MIN_WARP_POINTS:
             continue

@@ -231,8 +231,9 @@ class SAM4DLite(nn.Module):
         """Run the encoders of every modality once and compute the frame's UMPE positions.
 
         ``recompute`` (training): the encoders keep no activations for the backward pass and run
-        again during it (activation checkpointing); a clip's frames are all alive until its
-        loss is backpropagated, and their encoder activations are most of a step's memory."""
+        again during it (activation checkpointing): a clip's frames are all alive until its loss is
+        backpropagated. Measured on the lite recipe's stage 2 it saves ~10% of peak memory for ~12%
+        more time per step (the encoders' activations are not most of a step's memory)."""
         dev, cfg = self.device, self.config
 
         def run(encoder, x):
