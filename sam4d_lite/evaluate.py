@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from .metrics import StreamScores, iou
+from .predictor import CROSS_ROUNDS
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
 THING_CLASS_NAMES = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
@@ -742,7 +743,9 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
             for s in tqdm(sp.seeds[: max_sequences or 8], desc=f"generating {sp.name} split", disable=not progress)]
 
 
-def build_predictor(checkpoint: str | None, variant: str, device: str, non_overlap: bool = True):
+def build_predictor(checkpoint: str | None, variant: str, device: str, **predictor_kwargs):
+    """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
+    (``non_overlap``, ``cross_rounds``, ``cross_pickup``)."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
@@ -753,12 +756,13 @@ def build_predictor(checkpoint: str | None, variant: str, device: str, non_overl
         cfg.use_ego_motion = False
     model = SAM4DLite(cfg)
     model.load_state_dict(ckpt["model"])
-    return SAM4DPredictor(model, device=device, non_overlap=non_overlap)
+    return SAM4DPredictor(model, device=device, **predictor_kwargs)
 
 
 def _predictor(args, checkpoint: str | None, variant: str):
-    """``build_predictor`` with the command line's device and overlap rule."""
-    return build_predictor(checkpoint, variant, args.device, non_overlap=not args.allow_overlap)
+    """``build_predictor`` with the command line's device, overlap and cross-modal transfer rules."""
+    return build_predictor(checkpoint, variant, args.device, non_overlap=not args.allow_overlap,
+                           cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup)
 
 
 def evaluate(args) -> dict:
@@ -807,6 +811,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--allow-overlap", action="store_true",
                    help="track each object as if alone (default: objects tracked together share no pixel or point)")
+    p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,
+                   help="decoder passes with the other modality's mask moved across on a frame prompted in one "
+                        f"modality (default {CROSS_ROUNDS}; 0: the paper's predictor)")
+    p.add_argument("--no-cross-pickup", action="store_true",
+                   help="do not pick an object up in a modality from the other's carried mask (the paper's predictor)")
     p.add_argument("--lidar-scope", choices=("model", "sensor"), default="model",
                    help="score LiDAR points inside the model's voxel grid (default) or every point of the sensor")
     p.add_argument("--max-prompted", type=int, default=4, help="offline/online: prompted frames budget")

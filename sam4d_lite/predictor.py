@@ -29,11 +29,13 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
+from .mask_transfer import holds_object, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt, check_modality
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "sam4d_lite.pt"
+CROSS_ROUNDS = 3  # decoder passes with the other modality's mask moved across (see SAM4DPredictor)
 
 
 @dataclass
@@ -99,12 +101,22 @@ class SAM4DPredictor:
         the highest logit keeps a cell or point. The constrained masks are what is stored, carried
         and put in memory, so two neighbouring cars that start to merge are pulled apart on the next
         frame. False: each object is tracked as if it were alone.
+      cross_rounds: on a prompted frame where an object has no prompt in one modality, this many more
+        decoder passes, each with the other modality's mask moved across by the calibration as a
+        dense prompt (``mask_transfer.py``; our addition, 0 is the paper's predictor).
+      cross_pickup: on a propagated frame, a modality where the object was judged absent takes the
+        other modality's carried mask moved across (our addition; False is the paper's predictor).
     """
 
     def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
-                 non_overlap: bool = True):
+                 non_overlap: bool = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True):
+        if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
+            raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
+        both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
         self.bank_cls = bank_cls
         self.non_overlap = bool(non_overlap)
+        self.cross_rounds = int(cross_rounds) if both else 0
+        self.cross_pickup = bool(cross_pickup) and both
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.modalities = model.modalities
@@ -248,7 +260,7 @@ class SAM4DPredictor:
         # object was found in, not only the clicked one (a click in the image must refine the LiDAR
         # mask too, not replace it with what the click alone implies; the trainer's corrective
         # prompts do the same). Not stored: the next click must see the newest logits, not these.
-        call = ObjectPrompt({m: ModalityPrompt(p.points, p.labels, p.box, p.mask) for m, p in prompt.by_modality.items()})
+        call = _copy_prompt(prompt)
         if refine and frame_idx in obj.results:
             res = obj.results[frame_idx]
             for m in self.modalities:
@@ -258,19 +270,48 @@ class SAM4DPredictor:
                 if mp is None and res.object_score[m] <= 0:
                     continue  # judged absent there: nothing to refine
                 call.get(m).mask = self._prev_mask_prompt(m, res.logits[m].float().to(self.device), frame)
-        out = self.model.track_step(frame, [call], [obj.bank.select(frame_idx)], multimask=self._multimask(call))
+        memory = obj.bank.select(frame_idx)
+        out, override = self._decode_prompted(frame, prompt, call, memory)
+        unprompted = any(prompt.by_modality.get(m) is None or prompt.by_modality[m].is_empty() for m in self.modalities)
+        last = None
+        for _ in range(self.cross_rounds if unprompted else 0):
+            call = self._cross_prompt(prompt, out, frame)
+            if call is None or (last is not None and _same_masks(call, last)):
+                break  # nothing to move, or the same input again (a given mask moves the same each round)
+            out, override = self._decode_prompted(frame, prompt, call, memory)
+            last = call
+        entry = self.model.encode_memory(frame, out, is_prompted=True, masks=override or None)[0]
+        obj.bank.add(entry)
+        obj.results[frame_idx] = self._result(out, 0, is_prompted=True)
+        return self._frame_outputs(state, frame_idx)
+
+    def _decode_prompted(self, frame: FrameFeatures, prompt: ObjectPrompt, call: ObjectPrompt, memory):
+        """One decoder pass of a prompted frame; a mask prompt is the output, as SAM2 does. Returns
+        the output and those given masks as logits (what the memory encoder must see)."""
+        out = self.model.track_step(frame, [call], [memory], multimask=self._multimask(call))
         override = {}
-        for m in self.modalities:  # a mask prompt is the output, as SAM2 does
+        for m in self.modalities:
             mp = prompt.by_modality.get(m)
             if mp is not None and mp.mask is not None and mp.points is None and mp.box is None:
                 override[m] = mask_to_logits(m, mp.mask, frame)[None]
         for m, v in override.items():
             out.masks[m] = v
             out.object_score[m] = torch.full_like(out.object_score[m], 10.0)
-        entry = self.model.encode_memory(frame, out, is_prompted=True, masks=override or None)[0]
-        obj.bank.add(entry)
-        obj.results[frame_idx] = self._result(out, 0, is_prompted=True)
-        return self._frame_outputs(state, frame_idx)
+        return out, override
+
+    def _cross_prompt(self, prompt: ObjectPrompt, out: TrackOutput, frame: FrameFeatures) -> ObjectPrompt | None:
+        """The user's prompt plus, as each modality's dense prompt, the other modality's mask in
+        ``out`` moved across (``mask_transfer.py``); a given mask stays. None if nothing moves."""
+        call, moved = _copy_prompt(prompt), False
+        for m in self.modalities:
+            src = other(m)
+            if call.get(m).mask is not None or float(out.object_score[src][0]) <= 0:
+                continue
+            probs = torch.sigmoid(out.masks[src][:1].float())
+            if holds_object(probs):
+                call.get(m).mask = transfer(probs, src, m, frame)[0]
+                moved = True
+        return call if moved else None
 
     def _multimask(self, prompt: ObjectPrompt) -> bool:
         # SAM: a single click is ambiguous, so return the best of several candidates.
@@ -326,7 +367,21 @@ class SAM4DPredictor:
             masks = {m: torch.stack([r.logits[m].float() for r in res]).to(self.device) for m in self.modalities}
             scores = {m: torch.tensor([r.object_score[m] for r in res], device=self.device) for m in self.modalities}
             prompts = dict(zip((o.obj_id for o in have), self.model.carry_prompts(prev, masks, scores, frame)))
-        return [prompts.get(o.obj_id) for o in objs]
+        carried = [prompts.get(o.obj_id) for o in objs]
+        if self.cross_pickup:
+            for p in carried:
+                self._pick_up(p, frame)
+        return carried
+
+    def _pick_up(self, carried: ObjectPrompt | None, frame: FrameFeatures) -> None:
+        """An empty carry (judged absent there on the previous frame) takes the other modality's
+        carried mask moved across, when that one holds the object (``mask_transfer.py``); in place."""
+        if carried is None:
+            return
+        for m in self.modalities:
+            mine, theirs = carried.by_modality[m].mask, carried.by_modality[other(m)].mask
+            if float(mine.max()) <= 0.5 and holds_object(theirs):
+                carried.by_modality[m].mask = transfer(theirs[None], other(m), m, frame)[0]
 
     @torch.inference_mode()
     def propagate_in_video(self, state: InferenceState, start_frame_idx: int | None = None, reverse: bool = False,
@@ -368,6 +423,22 @@ class SAM4DPredictor:
                     obj.bank.add(entry)
                     obj.results[t] = self._result(out, b, is_prompted=False)
             yield self._frame_outputs(state, t)
+
+
+def _copy_prompt(prompt: ObjectPrompt) -> ObjectPrompt:
+    """A shallow copy whose per-modality prompts can be given another dense mask."""
+    return ObjectPrompt({m: ModalityPrompt(p.points, p.labels, p.box, p.mask) for m, p in prompt.by_modality.items()})
+
+
+def _same_masks(a: ObjectPrompt, b: ObjectPrompt) -> bool:
+    """Whether two prompts carry the same dense masks in every modality."""
+    if a.by_modality.keys() != b.by_modality.keys():
+        return False
+    for m, p in a.by_modality.items():
+        q = b.by_modality[m]
+        if (p.mask is None) != (q.mask is None) or (p.mask is not None and not torch.equal(p.mask, q.mask)):
+            return False
+    return True
 
 
 def non_overlapping(logits: torch.Tensor, present: torch.Tensor) -> torch.Tensor:

@@ -46,13 +46,19 @@ SIGMA_PX = 8.0  # image-plane click radius, model pixels
 SIGMA_M = 1.0  # 3D click radius, metres
 
 
-def _points_uv(frame: "FrameFeatures") -> tuple[torch.Tensor, torch.Tensor]:
-    """LiDAR points projected into the model image: uv (N, 2), in front (N,) bool."""
+def projected_points(frame: "FrameFeatures") -> tuple[torch.Tensor, torch.Tensor]:
+    """LiDAR points projected into the model image: uv (N, 2) model pixels, camera depth z (N,)."""
     def make():
         cam = frame.camera
         uv, z = project(frame.points.double(), cam.K.double(), cam.camera_to_lidar.double())
-        return uv.float(), z > 0.1
+        return uv.float(), z.float()
     return frame.cache("points_uv", make)
+
+
+def _points_uv(frame: "FrameFeatures") -> tuple[torch.Tensor, torch.Tensor]:
+    """LiDAR points projected into the model image: uv (N, 2), in front (N,) bool."""
+    uv, z = projected_points(frame)
+    return uv, z > 0.1
 
 
 def _pixel_grid(frame: "FrameFeatures") -> torch.Tensor:
@@ -143,7 +149,7 @@ def _mask_fields(out: dict, m: str, mask: torch.Tensor, frame: "FrameFeatures", 
         if has_img:
             out["img"][:, MASK] = torch.maximum(out["img"][:, MASK], mask.reshape(-1))
         if cross:
-            cell, ok = _point_cells(frame)
+            cell, ok = point_cells(frame)
             f = torch.zeros(frame.num_points, device=mask.device)
             f[ok] = mask.reshape(-1)[cell[ok]]
             out["pts"][:, MASK] = torch.maximum(out["pts"][:, MASK], f)
@@ -151,18 +157,19 @@ def _mask_fields(out: dict, m: str, mask: torch.Tensor, frame: "FrameFeatures", 
         if has_pts:
             out["pts"][:, MASK] = torch.maximum(out["pts"][:, MASK], mask)
         if cross:
-            cell, ok = _point_cells(frame)
+            cell, ok = point_cells(frame)
             cells = torch.zeros(h4 * w4, device=mask.device).scatter_reduce(0, cell[ok], mask[ok], "amax")
             out["img"][:, MASK] = torch.maximum(out["img"][:, MASK], cells)
 
 
-def _point_cells(frame: "FrameFeatures") -> tuple[torch.Tensor, torch.Tensor]:
+def point_cells(frame: "FrameFeatures") -> tuple[torch.Tensor, torch.Tensor]:
     """The stride-4 cell (flat index) each LiDAR point projects into, and whether it does."""
     def make():
         puv, front = _points_uv(frame)
         h4, w4 = frame.image.s4.shape[-2:]
         S = frame.camera.image_size
-        cu, cv = (puv[:, 0] * w4 / S).long(), (puv[:, 1] * h4 / S).long()
+        # Integer pixel centres: cell j holds the pixels whose centre u has 4j - 0.5 <= u < 4j + 3.5.
+        cu, cv = torch.floor((puv[:, 0] + 0.5) * w4 / S).long(), torch.floor((puv[:, 1] + 0.5) * h4 / S).long()
         ok = front & (cu >= 0) & (cu < w4) & (cv >= 0) & (cv < h4)
         return cv.clamp(0, h4 - 1) * w4 + cu.clamp(0, w4 - 1), ok
     return frame.cache("point_cells", make)

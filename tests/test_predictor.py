@@ -207,9 +207,10 @@ def test_a_correction_click_refines_both_modalities(seq, found_in_lidar, monkeyp
 
 def test_a_click_on_a_tracked_frame_refines_a_single_mask(seq, monkeypatch):
     """SAM's rule: several candidates only for a lone click with nothing else; a click that refines
-    a tracked frame comes with that frame's masks, so it gets one output (as in training)."""
+    a tracked frame comes with that frame's masks, so it gets one output (as in training). Without
+    the cross-modal rounds, which decode the frame again with masks (test_mask_transfer.py)."""
     torch.manual_seed(0)
-    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()), cross_rounds=0)
     state = pred.init_state(seq)
     oid, u, v = _some_instance(seq)
     calls = []

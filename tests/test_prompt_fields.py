@@ -25,7 +25,9 @@ def _cells(frame):
     cam = frame.camera
     uv, z = project(frame.points.double(), cam.K.double(), cam.camera_to_lidar.double())
     h4, w4 = frame.image.s4.shape[-2:]
-    cu, cv = (uv[:, 0] * w4 / cam.image_size).long(), (uv[:, 1] * h4 / cam.image_size).long()
+    # Integer pixel centres: cell j holds the pixels whose centre u has 4j - 0.5 <= u < 4j + 3.5.
+    cu = torch.floor((uv[:, 0] + 0.5) * w4 / cam.image_size).long()
+    cv = torch.floor((uv[:, 1] + 0.5) * h4 / cam.image_size).long()
     ok = (z > 0.1) & (cu >= 0) & (cu < w4) & (cv >= 0) & (cv < h4)
     return cv, cu, ok
 

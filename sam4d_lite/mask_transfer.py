@@ -1,0 +1,111 @@
+"""Cross-modal mask transfer: a mask in one modality as a dense prompt in the other, by geometry.
+
+**This is sam4d-lite's addition, not the paper's** (``SAM4DPredictor(cross_rounds=0,
+cross_pickup=False)`` is the paper's predictor). SAM4D answers a prompt in one modality with
+masks in both through the decoder alone (Sec. 4.3, Table 1); its cross-modal figures come from
+SAM2's pretrained decoder and 300k Waymo masklets. Our decoder, trained from scratch for a few
+hundred CPU steps, does segment the prompted modality but barely reaches the other one: one
+image click gave LiDAR mIoU 26.7 and one LiDAR click image mIoU 25.2 on the test split. It does
+refine a dense mask prompt in either modality well (that is what it learns from the mask carry,
+``mask_carry.py``). So the predictor hands the decoder, as the other modality's dense prompt,
+the mask it already has moved across by the calibration: camera and LiDAR see the same surfaces.
+
+- LiDAR -> image: each point's probability goes to the stride-4 cell it projects into (the
+  maximum where several do). At 64 beams a car's points hit nearly every one of its cells.
+- image -> LiDAR: each point takes the probability of the cell it projects into, but only inside
+  a depth window: ``[z_near - DEPTH_BEFORE, z_near + DEPTH_SPAN]`` in camera depth, ``z_near``
+  the ``NEAR_QUANTILE`` quantile of the depths of the points inside the mask. The ground and
+  buildings seen past the mask's edge project into it as well; they lie behind the object. An
+  object the LiDAR does not see (beyond its range, or hidden from it) moves nothing: at least
+  ``MIN_COVER`` of the mask's cells must hold a kept point, or the window would keep whatever
+  stray points land in a loose mask (measured: a far car's click mask took a nearer car's
+  points, and the non-overlap rule then took that car's LiDAR mask away from it). With the true
+  masks of the test split's objects the coverage is 0.9-1.0 for cars, 0.3-0.4 for a pedestrian
+  and 0 for the two objects beyond the LiDAR's range.
+
+Measured with the true masks of the test split's objects (on each one's largest frame): the
+transferred LiDAR mask has mean IoU 0.72 with the true image mask, the transferred image mask
+0.66 with the true LiDAR mask (the window cuts background, not the ground under a car's wheels);
+the decoder refines from there. How the predictor uses it (``predictor.py``):
+
+1. ``cross_rounds``: on a prompted frame, an object with no prompt in one modality is decoded
+   again, each round with the user's prompt plus, as each modality's dense prompt, the other
+   modality's mask of the round before moved across (a user's mask stays as given). The first
+   round gives the unprompted modality a shape, the second brings the prompted one the other's.
+2. ``cross_pickup``: on a propagated frame, a modality whose carry is empty (the object was
+   judged absent there on the previous frame) while the other modality's carry holds the object
+   gets that carry moved across: an object first seen by the LiDAR is picked up by the camera
+   when it comes into view, and the other way round.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+import torch
+
+from .prompt_fields import point_cells, projected_points
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .model import FrameFeatures
+
+NEAR_QUANTILE = 0.1  # the object's near surface: robust to a few stray points in front of it
+DEPTH_BEFORE = 0.5  # metres in front of it still kept (LiDAR noise, a mirror sticking out)
+DEPTH_SPAN = 4.0  # metres behind it: a car's visible surfaces span up to its length
+MIN_COVER = 0.3  # fraction of an image mask's cells the LiDAR must hit for the mask to move to it
+MIN_SOURCE = 3  # cells / points above 0.5 a source mask needs for the depth window and the pickup
+
+
+def lidar_to_image(probs: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
+    """(B, N) per-point probabilities -> (B, h, w) stride-4 cell probabilities (max per cell, 0 where no point lands)."""
+    cell, ok = point_cells(frame)
+    h, w = frame.image.s4.shape[-2:]
+    B = probs.shape[0]
+    out = torch.zeros(B, h * w, dtype=probs.dtype, device=probs.device)
+    out = out.scatter_reduce(1, cell[ok][None].expand(B, -1), probs[:, ok], "amax")
+    return out.view(B, h, w)
+
+
+def image_to_lidar(probs: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
+    """(B, h, w) stride-4 cell probabilities -> (B, N) per-point probabilities, depth-windowed (module docstring)."""
+    cell, ok = point_cells(frame)
+    _, z = projected_points(frame)
+    B = probs.shape[0]
+    flat = probs.reshape(B, -1)
+    out = flat[:, cell] * ok
+    for b in range(B):
+        inside = out[b] > 0.5
+        if int(inside.sum()) < MIN_SOURCE:
+            out[b] = 0
+            continue
+        near = torch.quantile(z[inside], NEAR_QUANTILE)
+        out[b] = out[b] * ((z >= near - DEPTH_BEFORE) & (z <= near + DEPTH_SPAN))
+        # The LiDAR must see the object the mask shows: most of its cells hold a kept point.
+        hit = torch.zeros_like(flat[b], dtype=torch.bool)
+        hit[cell[out[b] > 0.5]] = True
+        mask_cells = flat[b] > 0.5
+        if float(hit[mask_cells].float().mean()) < MIN_COVER:
+            out[b] = 0
+    return out
+
+
+_TRANSFER = {("pts", "img"): lidar_to_image, ("img", "pts"): image_to_lidar}
+
+
+def transfer(probs: torch.Tensor, source: str, target: str, frame: "FrameFeatures") -> torch.Tensor:
+    """B objects' probabilities in modality ``source`` ((B, h, w) stride-4 cells for ``"img"``, (B, N)
+    points for ``"pts"``) as probabilities in modality ``target`` on the same frame."""
+    if (source, target) not in _TRANSFER:
+        raise ValueError(f"transfer goes between 'img' and 'pts', got {source!r} -> {target!r}")
+    if frame.camera is None or frame.image is None:
+        raise ValueError("transfer needs a frame with a camera (FrameFeatures.camera and .image)")
+    return _TRANSFER[(source, target)](probs, frame)
+
+
+def other(modality: str) -> str:
+    return "pts" if modality == "img" else "img"
+
+
+def holds_object(probs: torch.Tensor) -> bool:
+    """Whether a probability mask has enough of an object to move across (``MIN_SOURCE``)."""
+    return int((probs > 0.5).sum()) >= MIN_SOURCE

@@ -1,0 +1,186 @@
+"""Cross-modal mask transfer (mask_transfer.py): against plain loops over the points, the depth
+window and coverage rule by their written definition, and the predictor's use of it."""
+
+import numpy as np
+import pytest
+import torch
+
+from data_synth import SceneConfig, generate_sequence
+from sam4d_lite import mask_transfer as T
+from sam4d_lite.geometry import project
+from sam4d_lite.model import FrameInput, SAM4DLite
+from sam4d_lite.predictor import SAM4DPredictor
+from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
+from sam4d_lite.train import tiny_config
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return generate_sequence(SceneConfig(seed=3, num_frames=4, image_width=96, image_height=64, lidar_columns=256))
+
+
+@pytest.fixture(scope="module")
+def frame(seq):
+    model = SAM4DLite(tiny_config())
+    with torch.no_grad():
+        return model.encode_frame(FrameInput.from_sequence(seq, 0))
+
+
+def _point_cells_loop(frame):
+    """Per point: (row, col) of the stride-4 cell it projects into (pixel centres at integers, so
+    cell j holds the pixels whose centre u has 4j - 0.5 <= u < 4j + 3.5), its depth, and whether
+    it lands in the image in front of the camera."""
+    cam = frame.camera
+    h4, w4 = frame.image.s4.shape[-2:]
+    S = cam.image_size
+    uv, z = project(frame.points.double().numpy(), cam.K.double().numpy(), cam.camera_to_lidar.double().numpy())
+    uv, z = np.asarray(uv), np.asarray(z)
+    out = []
+    for (u, v), d in zip(uv, z):
+        c, r = int(np.floor((u + 0.5) * w4 / S)), int(np.floor((v + 0.5) * h4 / S))
+        out.append((r, c, float(d), bool(d > 0.1 and 0 <= c < w4 and 0 <= r < h4)))
+    return out
+
+
+def _visible_object(seq, frame, min_points=15):
+    """A car with at least ``min_points`` LiDAR points projecting into the image."""
+    cells = _point_cells_loop(frame)
+    inst = seq.frames[0].point_instance
+    car = {c.id for c in seq.classes if c.name == "car"}
+    cars = [i.id for i in seq.instances if i.class_id in car]
+    ids, counts = np.unique(inst[np.isin(inst, cars)], return_counts=True)
+    for oid in ids[np.argsort(-counts)]:
+        sel = [i for i in np.flatnonzero(inst == oid) if cells[i][3]]
+        if len(sel) >= min_points:
+            return int(oid), sel
+    pytest.skip("no object seen by both modalities in this scene")
+
+
+def test_lidar_to_image_is_the_max_over_the_points_of_each_cell(frame):
+    g = torch.Generator().manual_seed(0)
+    probs = torch.rand(2, frame.num_points, generator=g)
+    got = T.lidar_to_image(probs, frame)
+    h4, w4 = frame.image.s4.shape[-2:]
+    want = np.zeros((2, h4, w4), np.float32)
+    for i, (r, c, _, ok) in enumerate(_point_cells_loop(frame)):
+        if ok:
+            want[:, r, c] = np.maximum(want[:, r, c], probs[:, i].numpy())
+    assert got.shape == (2, h4, w4)
+    assert np.allclose(got.numpy(), want) and want.sum() > 0
+
+
+def test_image_to_lidar_keeps_the_points_of_the_mask_within_the_depth_window(seq, frame):
+    _, sel = _visible_object(seq, frame)
+    cells = _point_cells_loop(frame)
+    h4, w4 = frame.image.s4.shape[-2:]
+    mask = torch.zeros(h4, w4)
+    for i in sel:
+        mask[cells[i][0], cells[i][1]] = 1.0
+    got = T.image_to_lidar(mask[None], frame)[0].numpy()
+    # The written definition: in the mask, and within [near - before, near + span] of the
+    # NEAR_QUANTILE depth of the points in the mask.
+    inside = [i for i, (r, c, _, ok) in enumerate(cells) if ok and mask[r, c] > 0.5]
+    near = float(np.quantile([cells[i][2] for i in inside], T.NEAR_QUANTILE))
+    want = np.zeros(frame.num_points, np.float32)
+    for i in inside:
+        if near - T.DEPTH_BEFORE <= cells[i][2] <= near + T.DEPTH_SPAN:
+            want[i] = 1.0
+    assert np.allclose(got, want)
+    assert got[sel].mean() > 0.5  # most of the object comes back
+    far = [i for i in inside if cells[i][2] > near + T.DEPTH_SPAN]
+    assert not got[far].any()  # what lies behind it does not
+
+
+def test_image_to_lidar_moves_nothing_where_the_lidar_does_not_see_the_mask(seq, frame):
+    h4, w4 = frame.image.s4.shape[-2:]
+    cells = _point_cells_loop(frame)
+    hit = np.zeros((h4, w4), bool)
+    for r, c, _, ok in cells:
+        if ok:
+            hit[r, c] = True
+    # A mask where most cells hold no point (the camera sees farther than the LiDAR's grid; a
+    # loose mask around a far car) must not grab the few points it covers.
+    empty = np.argwhere(~hit)
+    full = np.argwhere(hit)
+    if len(empty) < 20 or len(full) < T.MIN_SOURCE:
+        pytest.skip("scene without enough empty cells")
+    mask = torch.zeros(h4, w4)
+    for r, c in empty[:20]:
+        mask[r, c] = 1.0
+    for r, c in full[: T.MIN_SOURCE]:
+        mask[r, c] = 1.0
+    assert T.MIN_SOURCE / (20 + T.MIN_SOURCE) < T.MIN_COVER
+    assert not T.image_to_lidar(mask[None], frame).any()
+
+
+def test_transfer_rejects_unknown_pairs_and_frames_without_a_camera(frame):
+    with pytest.raises(ValueError, match="between 'img' and 'pts'"):
+        T.transfer(torch.zeros(1, 3), "pts", "pts", frame)
+    lidar_only = SAM4DLite(tiny_config(modalities=("pts",)))
+    with torch.no_grad():
+        f = lidar_only.encode_frame(FrameInput(0, np.eye(4), frame.points.numpy()))
+    with pytest.raises(ValueError, match="needs a frame with a camera"):
+        T.transfer(torch.zeros(1, f.num_points), "pts", "img", f)
+
+
+def _recording(pred, monkeypatch):
+    seen = []
+    real = pred.model.track_step
+    monkeypatch.setattr(pred.model, "track_step",
+                        lambda f, prompts, mem, **kw: seen.append(prompts) or real(f, prompts, mem, **kw))
+    return seen
+
+
+def test_a_prompt_in_one_modality_is_decoded_again_with_the_other_moved_across(seq, monkeypatch):
+    """cross_rounds: after a LiDAR mask, the image gets the LiDAR mask moved across as its dense
+    prompt; the given mask stays the LiDAR output; prompts in both modalities get no rounds."""
+    torch.manual_seed(0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()), cross_rounds=2)
+    state = pred.init_state(seq)
+    oid, sel = _visible_object(seq, pred.frame_features(state, 0))
+    given = np.zeros(len(seq.frames[0].points), bool)
+    given[sel] = True
+    seen = _recording(pred, monkeypatch)
+    _, _, out = pred.add_new_mask(state, 0, oid, given, modality="pts")
+    assert len(seen) == 2  # the prompt and one round: a second would see the same input again
+    frame = pred.frame_features(state, 0)
+    want = T.lidar_to_image(torch.sigmoid(torch.as_tensor((given - 0.5) * 20.0, dtype=torch.float32))[None], frame)[0]
+    assert torch.allclose(seen[1][0].by_modality["img"].mask, want)
+    assert torch.equal(seen[1][0].by_modality["pts"].mask, seen[0][0].by_modality["pts"].mask)  # as given
+    assert np.array_equal(out["pts"][0].numpy() > 0, given)
+    # Both modalities prompted: nothing to move across.
+    seen.clear()
+    pred.add_new_mask(state, 0, oid, seq.frames[0].instance_maps["FRONT"] == oid, modality="img")
+    assert len(seen) == 1
+    # The paper's predictor: no rounds.
+    paper = SAM4DPredictor(pred.model, cross_rounds=0)
+    seen.clear()
+    paper.add_new_mask(paper.init_state(seq), 0, oid, given, modality="pts")
+    assert len(seen) == 1
+
+
+def test_an_empty_carry_picks_the_object_up_from_the_other_modality(seq, frame):
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    _, sel = _visible_object(seq, frame)
+    pts = torch.zeros(frame.num_points)
+    pts[sel] = 0.9
+    h4, w4 = frame.image.s4.shape[-2:]
+    carried = ObjectPrompt({"img": ModalityPrompt(mask=torch.zeros(h4, w4)), "pts": ModalityPrompt(mask=pts.clone())})
+    pred._pick_up(carried, frame)
+    assert torch.allclose(carried.by_modality["img"].mask, T.lidar_to_image(pts[None], frame)[0])
+    assert torch.equal(carried.by_modality["pts"].mask, pts)  # the modality that holds the object is untouched
+    # A carry that holds the object in both is left alone; so is one that holds it in neither.
+    both = ObjectPrompt({"img": ModalityPrompt(mask=torch.full((h4, w4), 0.7)), "pts": ModalityPrompt(mask=pts.clone())})
+    pred._pick_up(both, frame)
+    assert torch.equal(both.by_modality["img"].mask, torch.full((h4, w4), 0.7))
+    none = ObjectPrompt({"img": ModalityPrompt(mask=torch.zeros(h4, w4)), "pts": ModalityPrompt(mask=torch.zeros(frame.num_points))})
+    pred._pick_up(none, frame)
+    assert not none.by_modality["img"].mask.any()
+    off = SAM4DPredictor(pred.model, cross_pickup=False)
+    assert not off.cross_pickup
+
+
+def test_cross_rounds_must_be_a_count():
+    with pytest.raises(ValueError, match="cross_rounds"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), cross_rounds=-1)
+    assert SAM4DPredictor(SAM4DLite(tiny_config(modalities=("img",))), cross_rounds=3).cross_rounds == 0
