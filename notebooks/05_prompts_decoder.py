@@ -27,6 +27,7 @@ from sam4d_lite.evaluate import box_of, corrective_click, first_click, truth
 from sam4d_lite.exercises import check
 from sam4d_lite.metrics import iou
 from sam4d_lite.model import camera_to_model_pixels
+from sam4d_lite.predictor import SAM4DPredictor
 from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
 from sam4d_lite.viz import bev_image, log_masks, overlay_masks, save_strip
 
@@ -100,6 +101,29 @@ rr.log("world/ego/FRONT/image/click", rr.Points2D(img_click, radii=4, colors=[25
 strip = nb.out_path("prompts.png")
 save_strip(strip, tiles, ncols=4, labels=labels)
 nb.image(strip, "figures/prompts")
+
+# %% The decoder alone, and with the mask moved across. Trained from scratch for a few hundred CPU
+# steps, our decoder segments the prompted modality but reaches the other one poorly from a click;
+# it refines a dense mask in either modality well (it learns that from the mask carry). So the
+# predictor decodes a frame prompted in one modality again, with the mask it already has moved
+# across by the calibration as the other modality's dense prompt (mask_transfer.py, sam4d-lite's
+# addition; SAM4DPredictor(cross_rounds=3) by default). cross_rounds=0 is the paper's predictor:
+# the decoder alone. Over the test split's objects this takes one LiDAR click's image mIoU from
+# about 30 to about 60 (docs/RESULTS.md); on this one car it may do more or less.
+nb.section("the decoder alone vs the mask moved across")
+paper = SAM4DPredictor(model, device=predictor.device, cross_rounds=0, cross_pickup=False)
+paper_state = paper.init_state(seq)
+rows = []
+for name in ("image click", "LiDAR click", "image box", "LiDAR BEV box"):
+    paper.reset_state(paper_state)
+    for c in prompts[name]:
+        _, ids, out = paper.add_new_points_or_box(paper_state, 0, car, **c)
+    alone = (out["img"][0].numpy() > 0, out["pts"][0].numpy() > 0)
+    moved = results[name]
+    rows.append({"prompt": name,
+                 "alone: image %": 100 * iou(alone[0], gts["img"]), "alone: LiDAR %": 100 * iou(alone[1], gts["pts"]),
+                 "moved: image %": 100 * iou(moved[0], gts["img"]), "moved: LiDAR %": 100 * iou(moved[1], gts["pts"])})
+nb.print_table(rows, fmt=".1f")
 
 # %% Inside the decoder: tokens and candidates. Here is one image click encoded by hand. The sparse
 # prompt tokens are [the click (UMPE + "positive" + "image" embeddings), the LiDAR placeholder].

@@ -56,7 +56,7 @@ MIN_COVER = 0.3  # fraction of an image mask's cells the LiDAR must hit for the 
 MIN_SOURCE = 3  # cells / points above 0.5 a source mask needs for the depth window and the pickup
 
 
-def lidar_to_image(probs: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
+def lidar_to_image(probs: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
     """(B, N) per-point probabilities -> (B, h, w) stride-4 cell probabilities (max per cell, 0 where no point lands)."""
     cell, ok = point_cells(frame)
     h, w = frame.image.s4.shape[-2:]
@@ -66,7 +66,7 @@ def lidar_to_image(probs: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
     return out.view(B, h, w)
 
 
-def image_to_lidar(probs: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
+def image_to_lidar(probs: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
     """(B, h, w) stride-4 cell probabilities -> (B, N) per-point probabilities, depth-windowed (module docstring)."""
     cell, ok = point_cells(frame)
     _, z = projected_points(frame)
@@ -92,7 +92,7 @@ def image_to_lidar(probs: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
 _TRANSFER = {("pts", "img"): lidar_to_image, ("img", "pts"): image_to_lidar}
 
 
-def transfer(probs: torch.Tensor, source: str, target: str, frame: "FrameFeatures") -> torch.Tensor:
+def transfer(probs: torch.Tensor, source: str, target: str, frame: FrameFeatures) -> torch.Tensor:
     """B objects' probabilities in modality ``source`` ((B, h, w) stride-4 cells for ``"img"``, (B, N)
     points for ``"pts"``) as probabilities in modality ``target`` on the same frame."""
     if (source, target) not in _TRANSFER:

@@ -101,7 +101,7 @@ class SAM4DPredictor:
         the highest logit keeps a cell or point. The constrained masks are what is stored, carried
         and put in memory, so two neighbouring cars that start to merge are pulled apart on the next
         frame. False: each object is tracked as if it were alone.
-      cross_rounds: on a prompted frame where an object has no prompt in one modality, this many more
+      cross_rounds: on a frame freshly prompted in one modality only (not a correction), this many more
         decoder passes, each with the other modality's mask moved across by the calibration as a
         dense prompt (``mask_transfer.py``; our addition, 0 is the paper's predictor).
       cross_pickup: on a propagated frame, a modality where the object was judged absent takes the
@@ -272,9 +272,13 @@ class SAM4DPredictor:
                 call.get(m).mask = self._prev_mask_prompt(m, res.logits[m].float().to(self.device), frame)
         memory = obj.bank.select(frame_idx)
         out, override = self._decode_prompted(frame, prompt, call, memory)
+        # Cross-modal rounds for a fresh prompt in one modality only. A correction of a frame that
+        # already has masks refines those (above) and keeps its other modality's mask: measured, the
+        # rounds there replaced a good tracked mask by the moved one (Fig. 6 online fell 42 -> 33).
         unprompted = any(prompt.by_modality.get(m) is None or prompt.by_modality[m].is_empty() for m in self.modalities)
+        fresh = not (refine and frame_idx in obj.results)
         last = None
-        for _ in range(self.cross_rounds if unprompted else 0):
+        for _ in range(self.cross_rounds if unprompted and fresh else 0):
             call = self._cross_prompt(prompt, out, frame)
             if call is None or (last is not None and _same_masks(call, last)):
                 break  # nothing to move, or the same input again (a given mask moves the same each round)

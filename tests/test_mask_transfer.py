@@ -152,6 +152,13 @@ def test_a_prompt_in_one_modality_is_decoded_again_with_the_other_moved_across(s
     seen.clear()
     pred.add_new_mask(state, 0, oid, seq.frames[0].instance_maps["FRONT"] == oid, modality="img")
     assert len(seen) == 1
+    # A correction of a frame that has masks refines them, with no rounds (its other modality keeps its mask).
+    fresh = pred.init_state(seq)
+    pred.add_new_mask(fresh, 0, oid, given, modality="pts")
+    seen.clear()
+    pred.add_new_points_or_box(fresh, 0, oid, points=[seq.frames[0].points[sel[0]]], labels=[1], modality="pts",
+                               clear_old_points=False)
+    assert len(seen) == 1 and "img" not in fresh.objects[oid].prompts[0].by_modality
     # The paper's predictor: no rounds.
     paper = SAM4DPredictor(pred.model, cross_rounds=0)
     seen.clear()
