@@ -24,7 +24,7 @@ the mask it already has moved across by the calibration: camera and LiDAR see th
   and 0 for the two objects beyond the LiDAR's range.
 
 Measured with the true masks of the test split's objects (on each one's largest frame): the
-transferred LiDAR mask has mean IoU 0.72 with the true image mask, the transferred image mask
+transferred LiDAR mask has mean IoU 0.75 with the true image mask, the transferred image mask
 0.66 with the true LiDAR mask (the window cuts background, not the ground under a car's wheels);
 the decoder refines from there. How the predictor uses it (``predictor.py``):
 
