@@ -111,7 +111,7 @@ nb.image(strip, "figures/prompts")
 # the decoder alone. Over the test split's objects this takes one LiDAR click's image mIoU from
 # about 30 to about 60 (docs/RESULTS.md); on this one car it may do more or less.
 nb.section("the decoder alone vs the mask moved across")
-paper = SAM4DPredictor(model, device=predictor.device, cross_rounds=0, cross_pickup=False)
+paper = SAM4DPredictor(model, device=predictor.device, cross_rounds=0, cross_pickup=False, cross_refine=())
 paper_state = paper.init_state(seq)
 rows = []
 for name in ("image click", "LiDAR click", "image box", "LiDAR BEV box"):

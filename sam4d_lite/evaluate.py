@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from .metrics import StreamScores, iou
-from .predictor import CROSS_ROUNDS
+from .predictor import CROSS_REFINE, CROSS_ROUNDS
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
 THING_CLASS_NAMES = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
@@ -745,7 +745,7 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
 
 def build_predictor(checkpoint: str | None, variant: str, device: str, **predictor_kwargs):
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
-    (``non_overlap``, ``cross_rounds``, ``cross_pickup``)."""
+    (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``)."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
@@ -762,7 +762,8 @@ def build_predictor(checkpoint: str | None, variant: str, device: str, **predict
 def _predictor(args, checkpoint: str | None, variant: str):
     """``build_predictor`` with the command line's device, overlap and cross-modal transfer rules."""
     return build_predictor(checkpoint, variant, args.device, non_overlap=not args.allow_overlap,
-                           cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup)
+                           cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
+                           cross_refine=tuple(args.cross_refine))
 
 
 def evaluate(args) -> dict:
@@ -816,6 +817,9 @@ def main(argv: list[str] | None = None) -> int:
                         f"modality (default {CROSS_ROUNDS}; 0: the paper's predictor)")
     p.add_argument("--no-cross-pickup", action="store_true",
                    help="do not pick an object up in a modality from the other's carried mask (the paper's predictor)")
+    p.add_argument("--cross-refine", nargs="*", choices=("img", "pts"), default=list(CROSS_REFINE),
+                   help="modalities re-decoded on tracked frames with the other's mask moved across "
+                        f"(default {' '.join(CROSS_REFINE)}; none given: the paper's predictor)")
     p.add_argument("--lidar-scope", choices=("model", "sensor"), default="model",
                    help="score LiDAR points inside the model's voxel grid (default) or every point of the sensor")
     p.add_argument("--max-prompted", type=int, default=4, help="offline/online: prompted frames budget")

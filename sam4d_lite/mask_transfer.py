@@ -1,7 +1,7 @@
 """Cross-modal mask transfer: a mask in one modality as a dense prompt in the other, by geometry.
 
 **This is sam4d-lite's addition, not the paper's** (``SAM4DPredictor(cross_rounds=0,
-cross_pickup=False)`` is the paper's predictor). SAM4D answers a prompt in one modality with
+cross_pickup=False, cross_refine=())`` is the paper's predictor). SAM4D answers a prompt in one modality with
 masks in both through the decoder alone (Sec. 4.3, Table 1); its cross-modal figures come from
 SAM2's pretrained decoder and 300k Waymo masklets. Our decoder, trained from scratch for a few
 hundred CPU steps, does segment the prompted modality but barely reaches the other one: one
@@ -36,6 +36,9 @@ the decoder refines from there. How the predictor uses it (``predictor.py``):
    judged absent there on the previous frame) while the other modality's carry holds the object
    gets that carry moved across: an object first seen by the LiDAR is picked up by the camera
    when it comes into view, and the other way round.
+3. ``cross_refine``: a tracked frame is decoded a second time, each modality's dense prompt the
+   higher of its own first-pass mask and the other's moved across; the image takes that second
+   output (the LiDAR keeps its first: it drifts less, and taking the second lowered it on val).
 """
 
 from __future__ import annotations

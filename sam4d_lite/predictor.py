@@ -29,13 +29,14 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
-from .mask_transfer import holds_object, other, transfer
+from .mask_transfer import MIN_SOURCE, holds_object, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt, check_modality
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "sam4d_lite.pt"
 CROSS_ROUNDS = 3  # decoder passes with the other modality's mask moved across (see SAM4DPredictor)
+CROSS_REFINE = ("img",)  # modalities re-decoded on tracked frames with the other's mask moved across
 
 
 @dataclass
@@ -106,10 +107,18 @@ class SAM4DPredictor:
         dense prompt (``mask_transfer.py``; our addition, 0 is the paper's predictor).
       cross_pickup: on a propagated frame, a modality where the object was judged absent takes the
         other modality's carried mask moved across (our addition; False is the paper's predictor).
+      cross_refine: the modalities whose tracked masks come from a second decoder pass, in which each
+        modality's dense prompt is its own first-pass mask or the other modality's moved across,
+        whichever is higher (our addition; ``()`` is the paper's predictor). The image only by
+        default: measured on the val split, the second pass raised the image and lowered the LiDAR
+        when both took it (semi mask 43.7 / 57.8 -> 48.3 / 56.7), and raised both when only the
+        image did (-> 47.9 / 60.5; one click 35.5 / 51.3 -> 40.4 / 51.5). It costs one more decoder
+        pass per tracked frame.
     """
 
     def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
-                 non_overlap: bool = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True):
+                 non_overlap: bool = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
+                 cross_refine: tuple[str, ...] = CROSS_REFINE):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -117,6 +126,10 @@ class SAM4DPredictor:
         self.non_overlap = bool(non_overlap)
         self.cross_rounds = int(cross_rounds) if both else 0
         self.cross_pickup = bool(cross_pickup) and both
+        bad = [m for m in cross_refine if m not in ("img", "pts")]
+        if bad or isinstance(cross_refine, str):
+            raise ValueError(f"cross_refine must be a tuple of modalities ('img', 'pts'), got {cross_refine!r}")
+        self.cross_refine = tuple(cross_refine) if both else ()
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.modalities = model.modalities
@@ -387,6 +400,26 @@ class SAM4DPredictor:
             if float(mine.max()) <= 0.5 and holds_object(theirs):
                 carried.by_modality[m].mask = transfer(theirs[None], other(m), m, frame)[0]
 
+    def _cross_refine(self, frame: FrameFeatures, out: TrackOutput, memories) -> TrackOutput:
+        """A tracked frame decoded a second time, each modality's dense prompt the max of its own
+        first-pass mask and the other modality's moved across (``mask_transfer.py``); the modalities
+        in ``cross_refine`` take the second pass's output, the others keep the first."""
+        present = {m: out.object_score[m] > 0 for m in self.modalities}
+        probs = {m: torch.sigmoid(out.masks[m].float()) * _rows(present[m], out.masks[m]) for m in self.modalities}
+        dense = {}
+        for m in self.modalities:
+            src = other(m)
+            holds = (probs[src] > 0.5).flatten(1).sum(1) >= MIN_SOURCE
+            dense[m] = torch.maximum(probs[m], transfer(probs[src], src, m, frame) * _rows(holds, probs[m]))
+        B = len(memories)
+        prompts = [ObjectPrompt({m: ModalityPrompt(mask=dense[m][b]) for m in self.modalities}) for b in range(B)]
+        again = self.model.track_step(frame, prompts, memories)
+        for m in self.modalities:
+            if m not in self.cross_refine:
+                for name in ("masks", "all_masks", "iou", "best", "object_score", "obj_ptr"):
+                    getattr(again, name)[m] = getattr(out, name)[m]
+        return again
+
     @torch.inference_mode()
     def propagate_in_video(self, state: InferenceState, start_frame_idx: int | None = None, reverse: bool = False,
                            max_frame_num_to_track: int | None = None) -> Iterator[tuple[int, list[int], dict]]:
@@ -419,7 +452,10 @@ class SAM4DPredictor:
                     obj.results.pop(t, None)
             if todo:
                 prompts = self._carried(state, t - step, todo, frame)
-                out = self.model.track_step(frame, prompts, [o.bank.select(t, reverse) for o in todo])
+                memories = [o.bank.select(t, reverse) for o in todo]
+                out = self.model.track_step(frame, prompts, memories)
+                if self.cross_refine:
+                    out = self._cross_refine(frame, out, memories)
                 if self.non_overlap:
                     out.masks = {m: non_overlapping(lg, out.object_score[m] > 0) for m, lg in out.masks.items()}
                 entries = self.model.encode_memory(frame, out, is_prompted=False)
@@ -427,6 +463,11 @@ class SAM4DPredictor:
                     obj.bank.add(entry)
                     obj.results[t] = self._result(out, b, is_prompted=False)
             yield self._frame_outputs(state, t)
+
+
+def _rows(flags: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """(B,) flags as a float tensor that broadcasts over ``like`` (B, ...)."""
+    return flags.to(like.dtype).view(-1, *[1] * (like.ndim - 1))
 
 
 def _copy_prompt(prompt: ObjectPrompt) -> ObjectPrompt:

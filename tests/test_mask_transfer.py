@@ -191,3 +191,48 @@ def test_cross_rounds_must_be_a_count():
     with pytest.raises(ValueError, match="cross_rounds"):
         SAM4DPredictor(SAM4DLite(tiny_config()), cross_rounds=-1)
     assert SAM4DPredictor(SAM4DLite(tiny_config(modalities=("img",))), cross_rounds=3).cross_rounds == 0
+
+
+def test_cross_refine_decodes_the_image_again_with_the_lidar_mask_moved_across(seq, monkeypatch):
+    """cross_refine=("img",): a tracked frame is decoded twice; the second pass's dense prompts are
+    the first pass's masks, each raised to the other modality's moved across; the LiDAR output is
+    the first pass's (the same as without the refinement), the image output the second's."""
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config())
+    outs = {}
+    for refine in ((), ("img",)):
+        pred = SAM4DPredictor(model, cross_refine=refine, cross_rounds=0)
+        state = pred.init_state(seq)
+        oid, sel = _visible_object(seq, pred.frame_features(state, 0))
+        given = np.zeros(len(seq.frames[0].points), bool)
+        given[sel] = True
+        pred.add_new_mask(state, 0, oid, given, modality="pts")
+        pred.add_new_mask(state, 0, oid, seq.frames[0].instance_maps["FRONT"] == oid, modality="img")
+        seen, results = [], []
+        real = pred.model.track_step
+
+        def record(f, prompts, mem, real=real, seen=seen, results=results, **kw):
+            r = real(f, prompts, mem, **kw)
+            seen.append(prompts)
+            results.append(r)
+            return r
+
+        monkeypatch.setattr(pred.model, "track_step", record)
+        list(pred.propagate_in_video(state, max_frame_num_to_track=1))
+        monkeypatch.undo()
+        outs[refine] = state.objects[oid].results[1]
+        assert len(seen) == (2 if refine else 1)
+    first, again = results
+    frame = pred.frame_features(state, 1)
+    p = {m: torch.sigmoid(first.masks[m][0].float()) * float(first.object_score[m][0] > 0) for m in ("img", "pts")}
+    want_img = torch.maximum(p["img"], T.lidar_to_image(p["pts"][None], frame)[0]) if T.holds_object(p["pts"]) else p["img"]
+    assert torch.allclose(seen[1][0].by_modality["img"].mask, want_img)
+    assert torch.equal(outs[()].logits["pts"], outs[("img",)].logits["pts"])
+    assert torch.equal(outs[("img",)].logits["img"], again.masks["img"][0].to(torch.float16))
+
+
+def test_cross_refine_names_modalities():
+    with pytest.raises(ValueError, match="cross_refine"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), cross_refine="img")
+    with pytest.raises(ValueError, match="cross_refine"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), cross_refine=("rgb",))
