@@ -703,7 +703,11 @@ numbers of this run. What to keep in mind when reading them:
   the mask prompt of a tracked frame, `mask_carry.py`). The 'no mask carry' row of Table 6 shows
   that with these weights the tracking rests on the carry: memory attention alone does not track.
   For the same reason the 'no-ego' row measures mostly the carry without ego-motion (LiDAR masks
-  left where they were recorded), not Eq. 8 alone.
+  left where they were recorded), not Eq. 8 alone. The predictor adds a third thing: a mask in one
+  modality moved to the other by the calibration, as a dense prompt there (`mask_transfer.py`: on a
+  frame prompted in one modality, for an object absent from one modality's carry, and as a second
+  image pass on every tracked frame). The cross-modal figures of Table 1 rest on it; `evaluate
+  --cross-rounds 0 --no-cross-pickup --cross-refine` gives the decoder alone.
 - The ablation models (camera-only, LiDAR-only, fine-tuned, low resolution) are not trained from
   scratch as the paper's are: each starts from the full model's weights (`train --init`) and trains
   for 80-100 more steps in its own setting. They have seen more steps than the full model, which

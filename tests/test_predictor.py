@@ -158,9 +158,10 @@ def test_bad_sequences_rejected(seq, predictor):
 @pytest.mark.parametrize("carry", [True, False])
 def test_propagated_frames_get_the_carried_masks(seq, carry, monkeypatch):
     """With ``carry_masks`` every tracked frame's prompt is the previous frame's result, moved
-    (mask_carry.py); with it off, tracking sees memory alone (the paper's design)."""
+    (mask_carry.py); with it off, tracking sees memory alone (the paper's design). Without the
+    second image pass (cross_refine, test_mask_transfer.py), whose prompts are this pass's masks."""
     torch.manual_seed(0)
-    pred = SAM4DPredictor(SAM4DLite(tiny_config(carry_masks=carry)))
+    pred = SAM4DPredictor(SAM4DLite(tiny_config(carry_masks=carry)), cross_refine=())
     state = pred.init_state(seq)
     fr = seq.frames[0]
     inst = fr.point_instance[np.argmax(fr.point_instance > 0)]
