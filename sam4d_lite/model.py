@@ -298,9 +298,19 @@ class SAM4DLite(nn.Module):
         """
         if len(prompts) != len(memories):
             raise ValueError(f"prompts ({len(prompts)}) and memories ({len(memories)}) must list the same objects")
+        return self.decode(frame, prompts, self.condition(frame, memories), multimask=multimask)
+
+    def condition(self, frame: FrameFeatures, memories: list[list[MemoryEntry]]) -> dict[str, torch.Tensor]:
+        """The frame's tokens after memory attention (MCMA), (B, T_m, D) per modality, for B objects.
+        It does not depend on the prompts: several decoder passes of one frame share it."""
         memory = self.memory_tokens(frame, memories)
+        B = len(memories)
+        return {m: x.expand(B, -1, -1) for m, x in self.mcma(frame.tokens, frame.pos, memory).items()}
+
+    def decode(self, frame: FrameFeatures, prompts: list[ObjectPrompt | None], cond: dict[str, torch.Tensor],
+               multimask: bool = False) -> TrackOutput:
+        """Prompt encoding and mask decoding of B objects on conditioned tokens (``condition``)."""
         B = len(prompts)
-        cond = {m: x.expand(B, -1, -1) for m, x in self.mcma(frame.tokens, frame.pos, memory).items()}
         sparse, dense, fields = self.prompt_encoder(prompts, frame)
         dec = self.mask_decoder(cond, frame.pos, dense, sparse, frame, multimask=multimask, fields=fields)
         masks, all_masks, best, tok = {}, {}, {}, {}

@@ -283,8 +283,8 @@ class SAM4DPredictor:
                 if mp is None and res.object_score[m] <= 0:
                     continue  # judged absent there: nothing to refine
                 call.get(m).mask = self._prev_mask_prompt(m, res.logits[m].float().to(self.device), frame)
-        memory = obj.bank.select(frame_idx)
-        out, override = self._decode_prompted(frame, prompt, call, memory)
+        cond = self.model.condition(frame, [obj.bank.select(frame_idx)])  # shared by every pass below
+        out, override = self._decode_prompted(frame, prompt, call, cond)
         # Cross-modal rounds for a fresh prompt in one modality only. A correction of a frame that
         # already has masks refines those (above) and keeps its other modality's mask: measured, the
         # rounds there replaced a good tracked mask by the moved one (Fig. 6 online fell 42 -> 33).
@@ -295,17 +295,18 @@ class SAM4DPredictor:
             call = self._cross_prompt(prompt, out, frame)
             if call is None or (last is not None and _same_masks(call, last)):
                 break  # nothing to move, or the same input again (a given mask moves the same each round)
-            out, override = self._decode_prompted(frame, prompt, call, memory)
+            out, override = self._decode_prompted(frame, prompt, call, cond)
             last = call
         entry = self.model.encode_memory(frame, out, is_prompted=True, masks=override or None)[0]
         obj.bank.add(entry)
         obj.results[frame_idx] = self._result(out, 0, is_prompted=True)
         return self._frame_outputs(state, frame_idx)
 
-    def _decode_prompted(self, frame: FrameFeatures, prompt: ObjectPrompt, call: ObjectPrompt, memory):
-        """One decoder pass of a prompted frame; a mask prompt is the output, as SAM2 does. Returns
-        the output and those given masks as logits (what the memory encoder must see)."""
-        out = self.model.track_step(frame, [call], [memory], multimask=self._multimask(call))
+    def _decode_prompted(self, frame: FrameFeatures, prompt: ObjectPrompt, call: ObjectPrompt, cond):
+        """One decoder pass of a prompted frame on its conditioned tokens ``cond``; a mask prompt is
+        the output, as SAM2 does. Returns the output and those given masks as logits (what the
+        memory encoder must see)."""
+        out = self.model.decode(frame, [call], cond, multimask=self._multimask(call))
         override = {}
         for m in self.modalities:
             mp = prompt.by_modality.get(m)
@@ -400,7 +401,7 @@ class SAM4DPredictor:
             if float(mine.max()) <= 0.5 and holds_object(theirs):
                 carried.by_modality[m].mask = transfer(theirs[None], other(m), m, frame)[0]
 
-    def _cross_refine(self, frame: FrameFeatures, out: TrackOutput, memories) -> TrackOutput:
+    def _cross_refine(self, frame: FrameFeatures, out: TrackOutput, cond) -> TrackOutput:
         """A tracked frame decoded a second time, each modality's dense prompt the max of its own
         first-pass mask and the other modality's moved across (``mask_transfer.py``); the modalities
         in ``cross_refine`` take the second pass's output, the others keep the first."""
@@ -411,9 +412,9 @@ class SAM4DPredictor:
             src = other(m)
             holds = (probs[src] > 0.5).flatten(1).sum(1) >= MIN_SOURCE
             dense[m] = torch.maximum(probs[m], transfer(probs[src], src, m, frame) * _rows(holds, probs[m]))
-        B = len(memories)
+        B = out.object_score[self.modalities[0]].shape[0]
         prompts = [ObjectPrompt({m: ModalityPrompt(mask=dense[m][b]) for m in self.modalities}) for b in range(B)]
-        again = self.model.track_step(frame, prompts, memories)
+        again = self.model.decode(frame, prompts, cond)  # memory attention does not depend on the prompts
         for m in self.modalities:
             if m not in self.cross_refine:
                 for name in ("masks", "all_masks", "iou", "best", "object_score", "obj_ptr"):
@@ -452,10 +453,10 @@ class SAM4DPredictor:
                     obj.results.pop(t, None)
             if todo:
                 prompts = self._carried(state, t - step, todo, frame)
-                memories = [o.bank.select(t, reverse) for o in todo]
-                out = self.model.track_step(frame, prompts, memories)
+                cond = self.model.condition(frame, [o.bank.select(t, reverse) for o in todo])
+                out = self.model.decode(frame, prompts, cond)
                 if self.cross_refine:
-                    out = self._cross_refine(frame, out, memories)
+                    out = self._cross_refine(frame, out, cond)
                 if self.non_overlap:
                     out.masks = {m: non_overlapping(lg, out.object_score[m] > 0) for m, lg in out.masks.items()}
                 entries = self.model.encode_memory(frame, out, is_prompted=False)

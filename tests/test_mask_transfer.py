@@ -125,8 +125,8 @@ def test_transfer_rejects_unknown_pairs_and_frames_without_a_camera(frame):
 
 def _recording(pred, monkeypatch):
     seen = []
-    real = pred.model.track_step
-    monkeypatch.setattr(pred.model, "track_step",
+    real = pred.model.decode
+    monkeypatch.setattr(pred.model, "decode",
                         lambda f, prompts, mem, **kw: seen.append(prompts) or real(f, prompts, mem, **kw))
     return seen
 
@@ -209,7 +209,7 @@ def test_cross_refine_decodes_the_image_again_with_the_lidar_mask_moved_across(s
         pred.add_new_mask(state, 0, oid, given, modality="pts")
         pred.add_new_mask(state, 0, oid, seq.frames[0].instance_maps["FRONT"] == oid, modality="img")
         seen, results = [], []
-        real = pred.model.track_step
+        real = pred.model.decode
 
         def record(f, prompts, mem, real=real, seen=seen, results=results, **kw):
             r = real(f, prompts, mem, **kw)
@@ -217,7 +217,7 @@ def test_cross_refine_decodes_the_image_again_with_the_lidar_mask_moved_across(s
             results.append(r)
             return r
 
-        monkeypatch.setattr(pred.model, "track_step", record)
+        monkeypatch.setattr(pred.model, "decode", record)
         list(pred.propagate_in_video(state, max_frame_num_to_track=1))
         monkeypatch.undo()
         outs[refine] = state.objects[oid].results[1]

@@ -167,8 +167,8 @@ def test_propagated_frames_get_the_carried_masks(seq, carry, monkeypatch):
     inst = fr.point_instance[np.argmax(fr.point_instance > 0)]
     pred.add_new_mask(state, 0, 1, fr.point_instance == inst, modality="pts")
     seen = []
-    real = pred.model.track_step
-    monkeypatch.setattr(pred.model, "track_step", lambda f, prompts, mem, **kw: seen.append(prompts) or real(f, prompts, mem, **kw))
+    real = pred.model.decode
+    monkeypatch.setattr(pred.model, "decode", lambda f, prompts, mem, **kw: seen.append(prompts) or real(f, prompts, mem, **kw))
     list(pred.propagate_in_video(state, max_frame_num_to_track=2))
     assert len(seen) == 2
     if not carry:
@@ -192,8 +192,8 @@ def test_a_correction_click_refines_both_modalities(seq, found_in_lidar, monkeyp
     res = state.objects[oid].results[0]
     res.object_score["pts"] = 3.0 if found_in_lidar else -3.0
     seen = []
-    real = pred.model.track_step
-    monkeypatch.setattr(pred.model, "track_step", lambda f, prompts, mem, **kw: seen.append(prompts) or real(f, prompts, mem, **kw))
+    real = pred.model.decode
+    monkeypatch.setattr(pred.model, "decode", lambda f, prompts, mem, **kw: seen.append(prompts) or real(f, prompts, mem, **kw))
     pred.add_new_points_or_box(state, 0, oid, points=[[u + 2, v]], labels=[0], clear_old_points=False)
     call = seen[0][0]
     assert len(call.by_modality["img"].points) == 2
@@ -215,8 +215,8 @@ def test_a_click_on_a_tracked_frame_refines_a_single_mask(seq, monkeypatch):
     state = pred.init_state(seq)
     oid, u, v = _some_instance(seq)
     calls = []
-    real = pred.model.track_step
-    monkeypatch.setattr(pred.model, "track_step",
+    real = pred.model.decode
+    monkeypatch.setattr(pred.model, "decode",
                         lambda f, prompts, mem, multimask=False: calls.append(multimask) or real(f, prompts, mem, multimask=multimask))
     pred.add_new_points_or_box(state, 0, oid, points=[[u, v]], labels=[1])
     assert calls == [True]  # a lone first click
