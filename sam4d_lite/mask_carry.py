@@ -1,5 +1,5 @@
-"""Mask carry: the previous frame's masks, moved by the ego-motion, as the dense prompt of a
-propagated frame.
+"""Mask carry: the previous frame's masks, moved by the ego-motion (LiDAR) and the optical flow
+(image), as the dense prompt of a propagated frame.
 
 **This is sam4d-lite's addition, not the paper's** (``SAM4DConfig(carry_masks=False)`` is the
 paper's design). SAM4D tracks through memory attention alone (Sec. 4.4) and inherits SAM2's
@@ -17,16 +17,18 @@ smaller than one stride-16 token, so the dense embedding alone loses them):
   paper's sense) and every current point takes the largest probability among the moved points in
   its own and the 26 neighbouring ``voxel`` cells. Moving objects land a little off; the decoder,
   trained on carried masks, learns to correct that from the features and the memory.
-- Image: the previous stride-4 mask probabilities, moved in the image plane by the motion the
-  LiDAR sees (``image_motion``): the object's previous points, projected before and after the
-  ego-motion plus the object's own shift (where its carried points landed), give pixel
-  correspondences, and a scale and translation fitted to them warps the mask. Without it the
-  carried image mask stays where it was while the camera drives past, and the decoder, which
-  learns to refine the carry, follows it slowly (measured: a parked car's image IoU fell from
-  0.94 to 0.09 over 19 frames while its LiDAR IoU stayed at 0.99). The warp is used only where
-  the two modalities agreed on the object on the previous frame (``MIN_AGREEMENT``); an object
-  with fewer than ``MIN_WARP_POINTS`` points, or whose modalities disagree, keeps its image mask
-  where it was.
+- Image: the previous stride-4 mask probabilities, moved by the dense optical flow between the
+  two camera images (``image_flow``: DIS, as OpenCV implements it) onto the current frame. The
+  flow sees every motion at once: the ego's, the object's own, and the change of scale as it
+  comes closer. Without a warp the carried image mask stays where it was while the camera drives
+  past, and the decoder, which learns to refine the carry, follows it slowly (measured: a parked
+  car's image IoU fell from 0.94 to 0.09 over 19 frames while its LiDAR IoU stayed at 0.99).
+  Until session 6 a scale and shift fitted to the object's LiDAR points moved the mask; with the
+  true previous masks of the val split's objects that warp overlapped the current ones at mean
+  IoU 0.58, below leaving them unmoved (0.66), and the flow reaches 0.70: the object's own motion
+  had to be guessed from the carried points, which take in the ground around a car and pull the
+  mask down, and a car driving ahead at the ego's speed moves further than the carry reaches.
+  Small objects drifted off the carry a few pixels a frame and were lost after ~10 frames.
 
 An object judged absent in a modality on the previous frame (object score <= 0) carries an
 empty mask there. Memory attention (MCMA) still runs and still trains; the carry only gives the
@@ -37,16 +39,18 @@ from __future__ import annotations
 
 import itertools
 
+import cv2
+import numpy as np
 import torch
 
-from .geometry import project, relative_pose, transform_points
+from .geometry import relative_pose, transform_points
 from .prompts import ModalityPrompt, ObjectPrompt
 
 CARRY_VOXEL = 0.5  # metres: LiDAR rescans a surface a few tens of cm away from its last samples
 CARRY_MIN_PROB = 1e-4  # previous point probabilities up to this carry nothing (see carry_points)
-MIN_WARP_POINTS = 3  # object points (in front of the camera) needed to fit the image warp
-MIN_AGREEMENT = 0.5  # fraction of those points inside the previous image mask for the warp to be trusted
-SCALE_RANGE = (0.67, 1.5)  # an object's apparent size changes by far less between two frames at 10 Hz
+# DIS's medium preset: on the val split's objects, their true previous masks moved by it overlap the
+# current ones at mean IoU 0.70 (fast preset 0.67, Farneback 0.70 at twice the time; unmoved 0.66).
+FLOW_PRESET = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM
 
 _OFFSETS = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.long)
 
@@ -95,107 +99,71 @@ def carry_points(prev_points: torch.Tensor, prev_probs: torch.Tensor, T_t_from_p
     return out
 
 
-def image_motion(prev_points: torch.Tensor, prev_probs: torch.Tensor, carried: torch.Tensor,
-                 T_t_from_prev: torch.Tensor | None, points: torch.Tensor, K: torch.Tensor,
-                 camera_to_lidar: torch.Tensor, prev_image: torch.Tensor | None = None,
-                 image_size: int | None = None) -> torch.Tensor:
-    """Per-object image-plane motion ``u_t = s * u_prev + d`` estimated from LiDAR: (B, 3) rows (s, dx, dy).
-
-    ``prev_probs`` (B, N') the objects' point probabilities on the previous scan, ``carried`` (B, N)
-    the same carried onto the current scan (``carry_points``). Correspondences: each previous
-    object point p (probability > 0.5, in front of the camera) projects to u_prev, and to u_t at
-    ``T p + delta``, where ``delta`` is the object's own motion estimated as the shift between the
-    mean of its carried current points and the mean of its moved previous points (0 for a parked
-    car, up to the carry's reach for a moving one). s and d are the least-squares fit, s clamped
-    to ``SCALE_RANGE``; (1, 0, 0) where there are too few points.
-
-    ``prev_image`` (B, h, w) the previous image probabilities of the model image (``image_size``
-    pixels square): when given, the LiDAR motion is used only where the two modalities agreed on
-    the object, i.e. at least ``MIN_AGREEMENT`` of its projected points fall inside its image mask
-    (after a weak prompt the LiDAR mask can be on another object, and would drag the image mask
-    along: measured, it raised image NMP of 1-click tracking from 28 to 51).
-    """
-    if prev_image is not None and image_size is None:
-        raise ValueError("image_motion: `image_size` (the model image's side) is needed with `prev_image`")
-    B = prev_probs.shape[0]
-    out = prev_probs.new_zeros(B, 3)
-    out[:, 0] = 1.0
-    K, c2l = K.double(), camera_to_lidar.double()
-    for b in range(B):
-        obj = prev_probs[b] > 0.5
-        cur = carried[b] > 0.5
-        if int(obj.sum()) < MIN_WARP_POINTS or not cur.any():
-            continue
-        src = prev_points[obj].double()  # only the object's points need moving, not the scan
-        moved = src if T_t_from_prev is None else transform_points(T_t_from_prev.double(), src)
-        delta = points[cur].double().mean(0) - moved.mean(0)
-        u0, z0 = project(src, K, c2l)
-        u1, z1 = project(moved + delta, K, c2l)
-        ok = (z0 > 0.1) & (z1 > 0.1)
-        if int(ok.sum()) < MIN_WARP_POINTS:
-            continue
-        u0, u1 = u0[ok], u1[ok]
-        if prev_image is not None:
-            h, w = prev_image.shape[-2:]
-            cu = torch.floor((u0[:, 0] + 0.5) * w / image_size).long()
-            cv = torch.floor((u0[:, 1] + 0.5) * h / image_size).long()
-            inside = (cu >= 0) & (cu < w) & (cv >= 0) & (cv < h)
-            hit = torch.zeros_like(inside)
-            hit[inside] = prev_image[b][cv[inside], cu[inside]] > 0.5
-            if float(hit.float().mean()) < MIN_AGREEMENT:
-                continue
-        c0, c1 = u0.mean(0), u1.mean(0)
-        a, b1 = u0 - c0, u1 - c1
-        var = float((a * a).sum())
-        s = float((a * b1).sum()) / var if var > 1e-6 else 1.0
-        s = min(max(s, SCALE_RANGE[0]), SCALE_RANGE[1])
-        d = c1 - s * c0
-        out[b] = torch.tensor([s, float(d[0]), float(d[1])], dtype=out.dtype)
-    return out
+def model_gray(image: np.ndarray, image_size: int) -> np.ndarray:
+    """An (H, W, 3) RGB camera image (uint8, or float in [0, 1]) as the model sees it,
+    ``image_size`` pixels square, in grey levels (uint8): what the optical flow compares."""
+    img = np.asarray(image)
+    if img.ndim != 3 or img.shape[-1] != 3:
+        raise ValueError(f"`image` must be an (H,W,3) RGB array, got shape {tuple(img.shape)}")
+    if img.dtype != np.uint8:
+        img = np.clip(np.rint(img.astype(np.float32) * 255.0), 0, 255).astype(np.uint8)
+    if img.shape[:2] != (image_size, image_size):
+        shrink = img.shape[0] > image_size or img.shape[1] > image_size
+        img = cv2.resize(img, (image_size, image_size), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return cv2.cvtColor(np.ascontiguousarray(img), cv2.COLOR_RGB2GRAY)
 
 
-def warp_image_probs(probs: torch.Tensor, motion: torch.Tensor, image_size: int) -> torch.Tensor:
-    """Stride-4 probabilities (B, h, w) of the model image (``image_size`` pixels square) moved by
-    ``motion`` (B, 3) = (s, dx, dy) in model pixels: out(u) = probs((u - d) / s), 0 outside."""
+def image_flow(prev_gray: np.ndarray, gray: np.ndarray) -> torch.Tensor:
+    """Backward optical flow (S, S, 2), in model pixels: pixel u of the current image shows what
+    the previous image showed at u + flow(u). DIS (Kroeger et al., ECCV 2016) as OpenCV implements
+    it, ``FLOW_PRESET``; deterministic, ~10 ms for 256 x 256 on one core."""
+    if prev_gray.shape != gray.shape or gray.ndim != 2:
+        raise ValueError(f"image_flow: two grey images of one size expected, got {prev_gray.shape} and {gray.shape}")
+    flow = cv2.DISOpticalFlow_create(FLOW_PRESET).calc(np.ascontiguousarray(gray), np.ascontiguousarray(prev_gray), None)
+    return torch.from_numpy(flow)
+
+
+def warp_by_flow(probs: torch.Tensor, flow: torch.Tensor, image_size: int) -> torch.Tensor:
+    """Stride-4 probabilities (B, h, w) of the previous model image moved onto the current one by
+    the backward ``flow`` (S, S, 2) of ``image_flow``: each cell takes the previous probability at
+    its centre displaced by the cell's mean flow (bilinear; 0 from outside the image)."""
     B, h, w = probs.shape
     S = float(image_size)
+    if tuple(flow.shape) != (image_size, image_size, 2):
+        raise ValueError(f"flow must be ({image_size}, {image_size}, 2), got {tuple(flow.shape)}")
+    f = torch.nn.functional.interpolate(flow.permute(2, 0, 1)[None].to(probs), size=(h, w), mode="area")[0]
     # Cell centres in model pixels (integer-centred pixels, as prompt_fields._pixel_grid).
     ys = (torch.arange(h, dtype=probs.dtype, device=probs.device) + 0.5) * (S / h) - 0.5
     xs = (torch.arange(w, dtype=probs.dtype, device=probs.device) + 0.5) * (S / w) - 0.5
-    s, dx, dy = (motion[:, i].to(probs)[:, None] for i in range(3))
-    src_x = (xs[None] - dx) / s  # (B, w)
-    src_y = (ys[None] - dy) / s  # (B, h)
+    src_x, src_y = xs[None, :] + f[0], ys[:, None] + f[1]
     # grid_sample's normalised coordinates with align_corners=False: -1 and 1 are the outer pixel edges.
-    gx = (src_x + 0.5) / S * 2 - 1
-    gy = (src_y + 0.5) / S * 2 - 1
-    grid = torch.stack([gx[:, None, :].expand(B, h, w), gy[:, :, None].expand(B, h, w)], -1)
-    return torch.nn.functional.grid_sample(probs[:, None], grid, mode="bilinear", padding_mode="zeros",
-                                           align_corners=False)[:, 0]
+    grid = torch.stack([(src_x + 0.5) / S * 2 - 1, (src_y + 0.5) / S * 2 - 1], -1)
+    return torch.nn.functional.grid_sample(probs[:, None], grid[None].expand(B, h, w, 2), mode="bilinear",
+                                           padding_mode="zeros", align_corners=False)[:, 0]
 
 
 def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, torch.Tensor],
                   prev_points: torch.Tensor, prev_pose: torch.Tensor, points: torch.Tensor, pose: torch.Tensor,
-                  use_ego_motion: bool = True, camera=None) -> list[ObjectPrompt]:
+                  use_ego_motion: bool = True, flow: torch.Tensor | None = None,
+                  image_size: int | None = None) -> list[ObjectPrompt]:
     """Dense prompts for B objects on the current frame from their previous-frame outputs.
 
     ``prev_masks[m]``: logits, (B, 4h, 4w) image or (B, N') points; ``prev_scores[m]`` (B,) object
-    score logits; poses are the frames' ``lidar_to_world``; ``camera`` (a ``CameraGeometry``, the
-    same camera on both frames) lets the image mask follow the LiDAR (``image_motion``); without
-    it, or without LiDAR, the image mask stays in place. Returns one ``ObjectPrompt`` per object
-    holding a probability mask for every modality in ``prev_masks``.
+    score logits; poses are the frames' ``lidar_to_world``. ``flow`` (S, S, 2, ``image_flow``) of
+    the model image (``image_size`` = S pixels square) moves the image masks; without it they stay
+    in place. Returns one ``ObjectPrompt`` per object holding a probability mask
+    for every modality in ``prev_masks``.
     """
+    if flow is not None and image_size is None:
+        raise ValueError("carry_prompts: `image_size` (the model image's side) is needed with `flow`")
     probs = {m: torch.sigmoid(lg.detach().float()) * (prev_scores[m].detach() > 0).float().view(-1, *[1] * (lg.ndim - 1))
              for m, lg in prev_masks.items()}
-    T = relative_pose(pose, prev_pose) if use_ego_motion else None
     per_mod = {}
     if "pts" in probs:
+        T = relative_pose(pose, prev_pose) if use_ego_motion else None
         prev_points, points = prev_points.to(probs["pts"].device), points.to(probs["pts"].device)
         per_mod["pts"] = carry_points(prev_points, probs["pts"], T, points)
     if "img" in probs:
-        per_mod["img"] = probs["img"]
-        if "pts" in probs and camera is not None:
-            motion = image_motion(prev_points, probs["pts"], per_mod["pts"], T, points, camera.K, camera.camera_to_lidar,
-                                  prev_image=probs["img"], image_size=camera.image_size)
-            per_mod["img"] = warp_image_probs(probs["img"], motion, camera.image_size)
+        per_mod["img"] = probs["img"] if flow is None else warp_by_flow(probs["img"], flow, image_size)
     B = next(iter(per_mod.values())).shape[0] if per_mod else 0
     return [ObjectPrompt({m: ModalityPrompt(mask=p[b]) for m, p in per_mod.items()}) for b in range(B)]

@@ -26,7 +26,7 @@ import torch.nn.functional as F
 import torch.utils.checkpoint
 from torch import nn
 
-from . import geometry
+from . import geometry, mask_carry
 from .image_encoder import ImageEncoder, ImageFeatures, normalize_image
 from .lidar_encoder import LidarEncoder, LidarFeatures
 from .mask_decoder import MaskDecoder
@@ -155,6 +155,7 @@ class FrameFeatures:
     tokens: dict[str, torch.Tensor]
     pos: dict[str, torch.Tensor]
     geometry: dict[str, TokenGeometry]
+    gray: np.ndarray | None = None  # (S, S) uint8 model image in grey levels, for the mask carry's flow
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -248,7 +249,7 @@ class SAM4DLite(nn.Module):
         if not torch.isfinite(points).all():
             raise ValueError("points contain NaN or infinite coordinates")
         tokens, pos, geo = {}, {}, {}
-        camera = image_feats = lidar_feats = depth_prob = None
+        camera = image_feats = lidar_feats = depth_prob = gray = None
         if "img" in self.modalities:
             if frame.image is None or frame.K is None or frame.camera_to_lidar is None:
                 raise ValueError("this model needs a camera: FrameInput.image, .K and .camera_to_lidar must be set")
@@ -258,6 +259,7 @@ class SAM4DLite(nn.Module):
             K = scale_intrinsics(torch.as_tensor(np.asarray(frame.K), dtype=torch.float32), S / W, S / H)
             camera = CameraGeometry(frame.camera_name, K.to(dev), c2l.to(dev), S, (H, W))
             image_feats = run(self.image_encoder, normalize_image(frame.image, S).to(dev))
+            gray = mask_carry.model_gray(frame.image, S) if cfg.carry_masks else None
             h, w = image_feats.s16.shape[-2:]
             pos["img"], uv_norm, xyz_bins, weights = self.umpe.encode_image_tokens(
                 image_feats.s16, camera.K, camera.camera_to_lidar, (S, S))
@@ -273,7 +275,7 @@ class SAM4DLite(nn.Module):
             geo["pts"] = TokenGeometry(xyz=xyz)
         return FrameFeatures(frame_idx=frame.frame_idx, lidar_to_world=L.to(dev), points=points, camera=camera,
                              image=image_feats, lidar=lidar_feats, depth_prob=depth_prob, tokens=tokens,
-                             pos=pos, geometry=geo)
+                             pos=pos, geometry=geo, gray=gray)
 
     # ------------------------------------------------------------------------------ memory
     def memory_tokens(self, frame: FrameFeatures, memories: list[list[MemoryEntry]]) -> dict[str, MemoryTokens]:
@@ -351,11 +353,13 @@ class SAM4DLite(nn.Module):
         B = next(iter(prev_masks.values())).shape[0]
         if not self.config.carry_masks:
             return [None] * B
-        from .mask_carry import carry_prompts
-
-        return carry_prompts({m: prev_masks[m] for m in self.modalities}, prev_scores, prev.points,
-                             prev.lidar_to_world, frame.points, frame.lidar_to_world,
-                             use_ego_motion=self.config.use_ego_motion, camera=frame.camera)
+        flow = None
+        if prev.gray is not None and frame.gray is not None:  # one flow per pair of frames, for every object
+            flow = frame.cache(("flow", prev.frame_idx), lambda: mask_carry.image_flow(prev.gray, frame.gray))
+        return mask_carry.carry_prompts({m: prev_masks[m] for m in self.modalities}, prev_scores, prev.points,
+                                        prev.lidar_to_world, frame.points, frame.lidar_to_world,
+                                        use_ego_motion=self.config.use_ego_motion, flow=flow,
+                                        image_size=self.config.image_size)
 
     # ------------------------------------------------------------------------------ helpers
     def upsample_image_logits(self, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:

@@ -1,11 +1,12 @@
 """Mask carry (mask_carry.py) against a brute-force reference and a static scene seen twice."""
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
-from sam4d_lite.geometry import project, se3_inverse, transform_points
-from sam4d_lite.mask_carry import carry_points, carry_prompts, image_motion, warp_image_probs
+from sam4d_lite.geometry import se3_inverse, transform_points
+from sam4d_lite.mask_carry import carry_points, carry_prompts, image_flow, model_gray, warp_by_flow
 
 
 def _pose(yaw: float, t) -> torch.Tensor:
@@ -86,77 +87,101 @@ def test_bad_shapes_are_named():
 # ---------------------------------------------------------------------------------- the image warp
 
 
-# A forward-looking camera on the ego: camera z = LiDAR x, camera x = -LiDAR y, camera y = -LiDAR z.
-_C2L = torch.tensor([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=torch.float64)
-_K = torch.tensor([[100.0, 0, 127.5], [0, 100.0, 127.5], [0, 0, 1]], dtype=torch.float64)
+def _texture(size: int = 320, seed: int = 0) -> np.ndarray:
+    """A smooth random grey texture (uint8), which optical flow can follow everywhere."""
+    rng = np.random.default_rng(seed)
+    noise = rng.random((size // 8, size // 8)).astype(np.float32)
+    big = cv2.resize(noise, (size, size), interpolation=cv2.INTER_CUBIC)
+    big += 0.3 * cv2.resize(rng.random((size // 2, size // 2)).astype(np.float32), (size, size))
+    return np.clip((big - big.min()) / (big.max() - big.min()) * 255, 0, 255).astype(np.uint8)
 
 
-def _footprint(points: torch.Tensor, size: int = 64, S: int = 256) -> torch.Tensor:
-    """Stride-4 cells (size x size) that the points project into: the reference rasteriser."""
-    uv, z = project(points.double(), _K, _C2L)
-    out = torch.zeros(size, size)
-    c = torch.floor((uv + 0.5) * size / S).long()
-    ok = (z > 0) & (c >= 0).all(1) & (c < size).all(1)
-    out[c[ok, 1], c[ok, 0]] = 1.0
-    return out
+def _iou(a, b) -> float:
+    return float((a & b).sum() / (a | b).sum())
 
 
-def test_identity_and_whole_cell_warps_are_exact():
+def test_identity_and_whole_cell_flow_warps_are_exact():
     g = torch.Generator().manual_seed(3)
     probs = torch.rand(2, 64, 64, generator=g)
-    same = warp_image_probs(probs, torch.tensor([[1.0, 0, 0], [1.0, 0, 0]]), 256)
+    same = warp_by_flow(probs, torch.zeros(256, 256, 2), 256)
     assert torch.allclose(same, probs, atol=1e-6)
-    moved = warp_image_probs(probs, torch.tensor([[1.0, 8.0, -4.0], [1.0, 0, 0]]), 256)  # 2 cells right, 1 up
-    assert torch.allclose(moved[0, :-1, 2:], probs[0, 1:, :-2], atol=1e-6)
-    assert (moved[0, :, :2] == 0).all() and (moved[0, -1] == 0).all()  # nothing comes in from outside
+    flow = torch.zeros(256, 256, 2)
+    flow[..., 0], flow[..., 1] = -8.0, 4.0  # each pixel shows what was 8 px left of it and 4 px below
+    moved = warp_by_flow(probs, flow, 256)  # so the mask moves 2 cells right and 1 up
+    assert torch.allclose(moved[:, :-1, 2:], probs[:, 1:, :-2], atol=1e-6)
+    assert (moved[:, :, :2] == 0).all() and (moved[:, -1] == 0).all()  # nothing comes in from outside
 
 
-def test_image_motion_follows_a_static_object_under_ego_motion():
-    """A plane facing the camera 10 m ahead; the ego drives 1 m towards it: the image footprint
-    grows by 10/9 about the principal point, which the fitted warp must reproduce."""
-    ys, zs = torch.meshgrid(torch.linspace(1.0, 2.6, 30), torch.linspace(-0.5, 1.0, 30), indexing="ij")
-    plane = torch.stack([torch.full_like(ys, 10.0), ys, zs], -1).reshape(-1, 3)
-    T = torch.eye(4, dtype=torch.float64)
-    T[0, 3] = -1.0  # previous LiDAR coordinates -> current ones
-    cur = transform_points(T, plane.double()).float()
-    probs = torch.ones(1, len(plane))
-    carried = carry_points(plane, probs, T, cur)
-    motion = image_motion(plane, probs, carried, T, cur, _K, _C2L)
-    s, dx, dy = motion[0].tolist()
-    assert s == pytest.approx(10 / 9, rel=1e-3)
-    u0, _ = project(plane.double(), _K, _C2L)
-    u1, _ = project(cur.double(), _K, _C2L)
-    assert torch.allclose(s * u0 + torch.tensor([dx, dy], dtype=torch.float64), u1, atol=1e-3)
-    before, after = _footprint(plane), _footprint(cur)
-    warped = warp_image_probs(before[None], motion, 256)[0] > 0.5
-
-    def iou(a, b):
-        return float((a & b).sum() / (a | b).sum())
-
-    assert iou(warped, after > 0) > 0.95 > iou(before > 0, after > 0) + 0.1
+def test_flow_carries_a_mask_with_the_image_it_is_on():
+    """The camera image shifts by (6, -4) px and grows by 10/9 about a point (the ego driving
+    towards an object): the carried mask must follow both, where leaving it in place does not."""
+    tex = _texture()
+    M_shift = np.float32([[1, 0, 6], [0, 1, -4]])
+    c = np.float32([150.0, 120.0])
+    M_zoom = np.float32([[10 / 9, 0, c[0] * (1 - 10 / 9)], [0, 10 / 9, c[1] * (1 - 10 / 9)]])
+    prev = tex[:256, :256]
+    mask = np.zeros((256, 256), np.float32)
+    mask[96:160, 112:176] = 1.0  # a 64 px square, 16 x 16 cells
+    for M in (M_shift, M_zoom):
+        cur = cv2.warpAffine(tex, M, (320, 320), flags=cv2.INTER_LINEAR)[:256, :256]
+        target = cv2.warpAffine(mask, M, (256, 256), flags=cv2.INTER_NEAREST)
+        cells = lambda m: torch.from_numpy(cv2.resize(m, (64, 64), interpolation=cv2.INTER_AREA))  # noqa: E731
+        carried = warp_by_flow(cells(mask)[None], image_flow(prev, cur), 256)[0] > 0.5
+        want = cells(target) > 0.5
+        assert _iou(carried, want) > 0.9 > _iou(cells(mask) > 0.5, want) + 0.1
 
 
-def test_image_motion_needs_points():
-    T = torch.eye(4, dtype=torch.float64)
-    pts = torch.rand(10, 3) + torch.tensor([5.0, 0, 0])
-    probs = torch.zeros(1, 10)
-    probs[0, :2] = 1.0  # two points: too few to fit a warp
-    motion = image_motion(pts, probs, probs, T, pts, _K, _C2L)
-    assert motion.tolist() == [[1.0, 0.0, 0.0]]
+def test_model_gray_resizes_and_accepts_float_images():
+    img = np.zeros((128, 200, 3), np.uint8)
+    img[:, :100] = (255, 255, 255)
+    g = model_gray(img, 64)
+    assert g.shape == (64, 64) and g.dtype == np.uint8
+    assert g[:, :30].min() == 255 and g[:, 34:].max() == 0
+    assert np.array_equal(model_gray(img.astype(np.float32) / 255.0, 64), g)
+    with pytest.raises(ValueError, match="image"):
+        model_gray(np.zeros((8, 8)), 64)
 
 
-def test_image_motion_is_not_trusted_where_the_modalities_disagree():
-    """The LiDAR motion moves the image mask only if the object's points project into it."""
-    ys, zs = torch.meshgrid(torch.linspace(1.0, 2.6, 30), torch.linspace(-0.5, 1.0, 30), indexing="ij")
-    plane = torch.stack([torch.full_like(ys, 10.0), ys, zs], -1).reshape(-1, 3)
-    T = torch.eye(4, dtype=torch.float64)
-    T[0, 3] = -1.0
-    cur = transform_points(T, plane.double()).float()
-    probs = torch.ones(1, len(plane))
-    carried = carry_points(plane, probs, T, cur)
-    agree = image_motion(plane, probs, carried, T, cur, _K, _C2L, prev_image=_footprint(plane)[None], image_size=256)
-    assert agree[0, 0] == pytest.approx(10 / 9, rel=1e-3)
-    elsewhere = torch.zeros(1, 64, 64)
-    elsewhere[0, :5, :5] = 1.0  # the image mask is on something else
-    apart = image_motion(plane, probs, carried, T, cur, _K, _C2L, prev_image=elsewhere, image_size=256)
-    assert apart.tolist() == [[1.0, 0.0, 0.0]]
+def test_carry_prompts_moves_the_image_mask_by_the_flow():
+    logits = torch.full((1, 64, 64), -8.0)
+    logits[0, 10:20, 10:20] = 8.0
+    pts = torch.rand(20, 3)
+    eye = torch.eye(4, dtype=torch.float64)
+    flow = torch.zeros(256, 256, 2)
+    flow[..., 0] = -12.0  # 3 cells right
+    out = carry_prompts({"img": logits, "pts": torch.full((1, 20), 8.0)}, {"img": torch.ones(1), "pts": torch.ones(1)},
+                        pts, eye, pts, eye, flow=flow, image_size=256)
+    assert torch.allclose(out[0].by_modality["img"].mask[:, 3:], torch.sigmoid(logits[0, :, :-3]), atol=1e-6)
+    with pytest.raises(ValueError, match="image_size"):
+        carry_prompts({"img": logits}, {"img": torch.ones(1)}, pts, eye, pts, eye, flow=flow)
+    with pytest.raises(ValueError, match="flow"):
+        warp_by_flow(torch.rand(1, 64, 64), torch.zeros(128, 128, 2), 256)
+
+
+def test_model_carry_follows_the_camera_image():
+    """Through SAM4DLite: the frames' grey images give the flow (once per pair of frames), and a
+    carried image mask moves with the image content (here 16 camera px = 2 cells to the right)."""
+    from sam4d_lite.model import FrameInput, SAM4DLite
+    from sam4d_lite.train import tiny_config
+
+    model = SAM4DLite(tiny_config(image_size=128)).eval()
+    tex = _texture(seed=1)
+    K = np.array([[200.0, 0, 127.5], [0, 200.0, 127.5], [0, 0, 1]])
+    c2l = np.array([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=np.float64)
+    pts = np.random.default_rng(0).uniform([2, -5, -1], [20, 5, 1], (200, 3)).astype(np.float32)
+    frames = []
+    for t, dx in enumerate((0, 16)):
+        img = np.repeat(tex[:256, 40 - dx:296 - dx, None], 3, axis=2)  # content moves dx px right
+        frames.append(model.encode_frame(FrameInput(t, np.eye(4), pts, image=img, K=K, camera_to_lidar=c2l)))
+    assert frames[0].gray.shape == (128, 128)
+    logits = {"img": torch.full((1, 32, 32), -10.0), "pts": torch.full((1, 200), -10.0)}
+    logits["img"][0, 10:20, 8:16] = 10.0
+    scores = {"img": torch.ones(1), "pts": -torch.ones(1)}
+    with torch.no_grad():
+        carried = model.carry_prompts(frames[0], logits, scores, frames[1])[0].by_modality["img"].mask
+    assert ("flow", 0) in frames[1]._cache
+    want = torch.zeros(32, 32, dtype=torch.bool)
+    want[10:20, 10:18] = True
+    assert _iou(carried > 0.5, want) > 0.85 > _iou(torch.sigmoid(logits["img"][0]) > 0.5, want) + 0.2
+    off = SAM4DLite(tiny_config(image_size=128, carry_masks=False))
+    assert off.encode_frame(FrameInput(0, np.eye(4), pts, image=img, K=K, camera_to_lidar=c2l)).gray is None
