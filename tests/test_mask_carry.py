@@ -96,6 +96,11 @@ def _texture(size: int = 320, seed: int = 0) -> np.ndarray:
     return np.clip((big - big.min()) / (big.max() - big.min()) * 255, 0, 255).astype(np.uint8)
 
 
+def _cells(mask: np.ndarray) -> torch.Tensor:
+    """A 256 x 256 float mask as its 64 x 64 stride-4 cells' covered fractions."""
+    return torch.from_numpy(cv2.resize(mask, (64, 64), interpolation=cv2.INTER_AREA))
+
+
 def _iou(a, b) -> float:
     return float((a & b).sum() / (a | b).sum())
 
@@ -125,10 +130,9 @@ def test_flow_carries_a_mask_with_the_image_it_is_on():
     for M in (M_shift, M_zoom):
         cur = cv2.warpAffine(tex, M, (320, 320), flags=cv2.INTER_LINEAR)[:256, :256]
         target = cv2.warpAffine(mask, M, (256, 256), flags=cv2.INTER_NEAREST)
-        cells = lambda m: torch.from_numpy(cv2.resize(m, (64, 64), interpolation=cv2.INTER_AREA))  # noqa: E731
-        carried = warp_by_flow(cells(mask)[None], image_flow(prev, cur), 256)[0] > 0.5
-        want = cells(target) > 0.5
-        assert _iou(carried, want) > 0.9 > _iou(cells(mask) > 0.5, want) + 0.1
+        carried = warp_by_flow(_cells(mask)[None], image_flow(prev, cur), 256)[0] > 0.5
+        want = _cells(target) > 0.5
+        assert _iou(carried, want) > 0.9 > _iou(_cells(mask) > 0.5, want) + 0.1
 
 
 def test_model_gray_resizes_and_accepts_float_images():
