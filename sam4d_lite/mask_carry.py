@@ -23,12 +23,12 @@ smaller than one stride-16 token, so the dense embedding alone loses them):
   comes closer. Without a warp the carried image mask stays where it was while the camera drives
   past, and the decoder, which learns to refine the carry, follows it slowly (measured: a parked
   car's image IoU fell from 0.94 to 0.09 over 19 frames while its LiDAR IoU stayed at 0.99).
-  Until session 6 a scale and shift fitted to the object's LiDAR points moved the mask; with the
-  true previous masks of the val split's objects that warp overlapped the current ones at mean
-  IoU 0.58, below leaving them unmoved (0.66), and the flow reaches 0.70: the object's own motion
-  had to be guessed from the carried points, which take in the ground around a car and pull the
-  mask down, and a car driving ahead at the ego's speed moves further than the carry reaches.
-  Small objects drifted off the carry a few pixels a frame and were lost after ~10 frames.
+  An earlier version moved the mask by a scale and shift fitted to the object's LiDAR points.
+  Carrying the true previous masks of the val split's objects, that warp overlapped the current
+  masks at mean IoU 0.58, below leaving them unmoved (0.66); the flow reaches 0.70. The fitted
+  warp had to guess the object's own motion from the carried points, which take in the ground
+  around a car and pulled the mask down, and a car driving ahead at the ego's speed moves further
+  than the carry reaches; small objects slid off their carry a few pixels a frame.
 
 An object judged absent in a modality on the previous frame (object score <= 0) carries an
 empty mask there. Memory attention (MCMA) still runs and still trains; the carry only gives the
