@@ -132,12 +132,11 @@ def warp_by_flow(probs: torch.Tensor, flow: torch.Tensor, image_size: int) -> to
     if tuple(flow.shape) != (image_size, image_size, 2):
         raise ValueError(f"flow must be ({image_size}, {image_size}, 2), got {tuple(flow.shape)}")
     f = torch.nn.functional.interpolate(flow.permute(2, 0, 1)[None].to(probs), size=(h, w), mode="area")[0]
-    # Cell centres in model pixels (integer-centred pixels, as prompt_fields._pixel_grid).
-    ys = (torch.arange(h, dtype=probs.dtype, device=probs.device) + 0.5) * (S / h) - 0.5
-    xs = (torch.arange(w, dtype=probs.dtype, device=probs.device) + 0.5) * (S / w) - 0.5
-    src_x, src_y = xs[None, :] + f[0], ys[:, None] + f[1]
-    # grid_sample's normalised coordinates with align_corners=False: -1 and 1 are the outer pixel edges.
-    grid = torch.stack([(src_x + 0.5) / S * 2 - 1, (src_y + 0.5) / S * 2 - 1], -1)
+    # grid_sample's normalised coordinates (align_corners=False: -1 and 1 are the outer edges): the
+    # cell centres, displaced by the flow (S model pixels span 2).
+    ys = (torch.arange(h, dtype=probs.dtype, device=probs.device) + 0.5) / h * 2 - 1
+    xs = (torch.arange(w, dtype=probs.dtype, device=probs.device) + 0.5) / w * 2 - 1
+    grid = torch.stack([xs[None, :] + f[0] * (2 / S), ys[:, None] + f[1] * (2 / S)], -1)
     return torch.nn.functional.grid_sample(probs[:, None], grid[None].expand(B, h, w, 2), mode="bilinear",
                                            padding_mode="zeros", align_corners=False)[:, 0]
 

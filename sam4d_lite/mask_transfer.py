@@ -109,6 +109,12 @@ def other(modality: str) -> str:
     return "pts" if modality == "img" else "img"
 
 
+def holds_objects(probs: torch.Tensor) -> torch.Tensor:
+    """(B,) whether each of B probability masks (B, ...) has enough of an object to move across
+    (``MIN_SOURCE`` cells / points above 0.5)."""
+    return (probs > 0.5).flatten(1).sum(1) >= MIN_SOURCE
+
+
 def holds_object(probs: torch.Tensor) -> bool:
-    """Whether a probability mask has enough of an object to move across (``MIN_SOURCE``)."""
-    return int((probs > 0.5).sum()) >= MIN_SOURCE
+    """``holds_objects`` of one mask."""
+    return bool(holds_objects(probs[None])[0])

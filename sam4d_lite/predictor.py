@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
-from .mask_transfer import MIN_SOURCE, holds_object, other, transfer
+from .mask_transfer import holds_object, holds_objects, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt, check_modality
@@ -410,7 +410,7 @@ class SAM4DPredictor:
         dense = {}
         for m in self.modalities:
             src = other(m)
-            holds = (probs[src] > 0.5).flatten(1).sum(1) >= MIN_SOURCE
+            holds = holds_objects(probs[src])
             dense[m] = torch.maximum(probs[m], transfer(probs[src], src, m, frame) * _rows(holds, probs[m]))
         B = out.object_score[self.modalities[0]].shape[0]
         prompts = [ObjectPrompt({m: ModalityPrompt(mask=dense[m][b]) for m in self.modalities}) for b in range(B)]
