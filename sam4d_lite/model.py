@@ -27,6 +27,7 @@ import torch.utils.checkpoint
 from torch import nn
 
 from . import geometry, mask_carry
+from .guided_upsampling import GuidedFilter
 from .image_encoder import ImageEncoder, ImageFeatures, normalize_image
 from .lidar_encoder import LidarEncoder, LidarFeatures
 from .mask_decoder import MaskDecoder
@@ -38,6 +39,8 @@ from .umpe import UMPE
 
 # SAM2's logit for "no object here": low enough that sigmoid is 0, finite so arithmetic stays sane.
 NO_OBJ_LOGIT = -1024.0
+# The guided filter's output is a fit, not a probability: clamped to [floor, 1 - floor] before the logit.
+GUIDED_PROB_FLOOR = 1e-4
 
 
 @dataclass
@@ -63,6 +66,10 @@ class SAM4DConfig:
     use_ego_motion: bool = True
     prompt_fields: bool = True  # our addition for from-scratch CPU training, see prompt_fields.py
     carry_masks: bool = True  # our addition: previous masks as the dense prompt when tracking, see mask_carry.py
+    # Our addition: output image masks upsampled to the camera along its edges (guided_upsampling.py);
+    # radius 0 is bilinear, as SAM2. Radius and ridge chosen on the val split.
+    guided_radius: int = 3
+    guided_eps: float = 1e-4
 
     def __post_init__(self):
         self.modalities = tuple(self.modalities)
@@ -156,6 +163,7 @@ class FrameFeatures:
     pos: dict[str, torch.Tensor]
     geometry: dict[str, TokenGeometry]
     gray: np.ndarray | None = None  # (S, S) uint8 model image in grey levels, for the mask carry's flow
+    guide: np.ndarray | None = None  # (H, W, 3) camera image, for the guided upsampling of output masks
     _cache: dict = field(default_factory=dict, repr=False)
 
     @property
@@ -249,7 +257,7 @@ class SAM4DLite(nn.Module):
         if not torch.isfinite(points).all():
             raise ValueError("points contain NaN or infinite coordinates")
         tokens, pos, geo = {}, {}, {}
-        camera = image_feats = lidar_feats = depth_prob = gray = None
+        camera = image_feats = lidar_feats = depth_prob = gray = guide = None
         if "img" in self.modalities:
             if frame.image is None or frame.K is None or frame.camera_to_lidar is None:
                 raise ValueError("this model needs a camera: FrameInput.image, .K and .camera_to_lidar must be set")
@@ -260,6 +268,7 @@ class SAM4DLite(nn.Module):
             camera = CameraGeometry(frame.camera_name, K.to(dev), c2l.to(dev), S, (H, W))
             image_feats = run(self.image_encoder, normalize_image(frame.image, S).to(dev))
             gray = mask_carry.model_gray(frame.image, S) if cfg.carry_masks else None
+            guide = np.asarray(frame.image) if cfg.guided_radius > 0 else None
             h, w = image_feats.s16.shape[-2:]
             pos["img"], uv_norm, xyz_bins, weights = self.umpe.encode_image_tokens(
                 image_feats.s16, camera.K, camera.camera_to_lidar, (S, S))
@@ -275,7 +284,7 @@ class SAM4DLite(nn.Module):
             geo["pts"] = TokenGeometry(xyz=xyz)
         return FrameFeatures(frame_idx=frame.frame_idx, lidar_to_world=L.to(dev), points=points, camera=camera,
                              image=image_feats, lidar=lidar_feats, depth_prob=depth_prob, tokens=tokens,
-                             pos=pos, geometry=geo, gray=gray)
+                             pos=pos, geometry=geo, gray=gray, guide=guide)
 
     # ------------------------------------------------------------------------------ memory
     def memory_tokens(self, frame: FrameFeatures, memories: list[list[MemoryEntry]]) -> dict[str, MemoryTokens]:
@@ -363,9 +372,17 @@ class SAM4DLite(nn.Module):
 
     # ------------------------------------------------------------------------------ helpers
     def upsample_image_logits(self, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
-        """(B, 4h, 4w) stride-4 logits -> (B, H, W) at the camera's resolution."""
+        """(B, 4h, 4w) stride-4 logits -> (B, H, W) at the camera's resolution: bilinear, then (with
+        ``guided_radius`` > 0 and the frame's camera image) the probabilities guided-filtered along
+        the image's edges (``guided_upsampling.py``) and returned as logits again."""
         H, W = frame.camera.orig_hw
-        return F.interpolate(logits[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
+        up = F.interpolate(logits[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
+        cfg = self.config
+        if cfg.guided_radius <= 0 or frame.guide is None or len(up) == 0:
+            return up
+        filt = frame.cache("guided_filter", lambda: GuidedFilter(frame.guide, cfg.guided_radius, cfg.guided_eps))
+        q = filt(torch.sigmoid(up).cpu()).to(up.device)
+        return torch.logit(q.clamp(GUIDED_PROB_FLOOR, 1 - GUIDED_PROB_FLOOR))
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per component, as supp. A lists them (a shared module, the UMPE inside the

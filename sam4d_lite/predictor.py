@@ -353,25 +353,16 @@ class SAM4DPredictor:
         obj_ids = state.obj_ids
         out = {}
         for m in self.modalities:
-            rows = []
-            for oid in obj_ids:
-                res = state.objects[oid].results.get(frame_idx)
-                if res is None:
-                    rows.append(None)
-                    continue
-                lg = res.logits[m].float().to(self.device)
-                if res.object_score[m] <= 0:  # judged absent in this modality
-                    lg = torch.full_like(lg, NO_OBJ_LOGIT)
-                rows.append(lg)
-            if m == "img":
-                H, W = frame.camera.orig_hw
-                full = [torch.full((H, W), NO_OBJ_LOGIT) if r is None else
-                        self.model.upsample_image_logits(r[None], frame)[0].cpu() for r in rows]
-                out[m] = torch.stack(full) if full else torch.zeros(0, H, W)
-            else:
-                N = frame.num_points
-                full = [torch.full((N,), NO_OBJ_LOGIT) if r is None else r.cpu() for r in rows]
-                out[m] = torch.stack(full) if full else torch.zeros(0, N)
+            shape = frame.camera.orig_hw if m == "img" else (frame.num_points,)
+            full = torch.full((len(obj_ids), *shape), NO_OBJ_LOGIT)  # no result, or judged absent here
+            rows = [(r, state.objects[oid].results.get(frame_idx)) for r, oid in enumerate(obj_ids)]
+            rows = [(r, res) for r, res in rows if res is not None and res.object_score[m] > 0]
+            if rows:
+                lg = torch.stack([res.logits[m].float() for _, res in rows]).to(self.device)
+                if m == "img":  # all objects at once: the guided filter's image terms are shared
+                    lg = self.model.upsample_image_logits(lg, frame)
+                full[[r for r, _ in rows]] = lg.cpu()
+            out[m] = full
         return frame_idx, obj_ids, out
 
     def _carried(self, state: InferenceState, prev_idx: int, objs: list[ObjectState], frame: FrameFeatures):
