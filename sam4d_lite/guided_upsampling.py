@@ -29,9 +29,20 @@ __all__ = ["GuidedFilter", "box_mean"]
 
 def box_mean(x: torch.Tensor, radius: int) -> torch.Tensor:
     """Mean over the (2r+1)^2 window around each pixel of (C, H, W) maps; windows that cross the
-    border average the pixels they hold (He et al.'s normalisation by the box sum of ones)."""
-    k = 2 * radius + 1
-    return F.avg_pool2d(x[None], k, stride=1, padding=radius, count_include_pad=False)[0]
+    border average the pixels they hold (He et al.'s normalisation by the box sum of ones).
+
+    Box sums as differences of cumulative sums, one axis at a time (several times faster than a
+    pooling kernel on a CPU), in float64: the filter subtracts such means from each other."""
+    r = radius
+    H, W = x.shape[-2:]
+    c = F.pad(x.double(), (r + 1, r)).cumsum(-1)
+    rows = c[..., 2 * r + 1:] - c[..., : W]
+    c = F.pad(rows, (0, 0, r + 1, r)).cumsum(-2)
+    sums = c[..., 2 * r + 1:, :] - c[..., : H, :]
+    def count(n):  # pixels of a clipped 1D window around each index
+        i = torch.arange(n, dtype=torch.float64)
+        return (i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1
+    return (sums / (count(H)[:, None] * count(W)[None])).to(x.dtype)
 
 
 class GuidedFilter:
@@ -43,6 +54,8 @@ class GuidedFilter:
       eps: the ridge on the per-window colour covariance; small follows weak edges too.
 
     Call with (B, H, W) maps (mask probabilities) to get (B, H, W) filtered maps.
+
+    The guide's window means are of the whole image, so a crop of them is exact for any window.
     """
 
     def __init__(self, guide, radius: int, eps: float):
@@ -60,19 +73,53 @@ class GuidedFilter:
         H, W = self.I.shape[-2:]
         outer = (self.I[:, None] * self.I[None]).reshape(9, H, W)
         cov = box_mean(outer, radius).reshape(3, 3, H, W) - self.mean_I[:, None] * self.mean_I[None]
-        sigma = cov.permute(2, 3, 0, 1) + eps * torch.eye(3)  # (H, W, 3, 3)
-        self.inv_sigma = torch.linalg.inv(sigma)
+        self.inv_sigma = _inverse_3x3(cov + eps * torch.eye(3)[:, :, None, None])  # (3, 3, H, W)
 
-    def __call__(self, p: torch.Tensor) -> torch.Tensor:
+    def __call__(self, p: torch.Tensor, support: float = 0.0) -> torch.Tensor:
+        """Filter (B, H, W) maps. ``support`` > 0: each map is filtered only inside the box around
+        its values above ``support``, widened by 3r + 1 pixels, and kept as it is outside. Exact
+        when the map is 0 outside that box: within 2r of the crop's edge every window holds only
+        zeros, so its fit is 0 whether the crop cuts it or not, and a pixel within r of the edge
+        averages only such fits. Masks are small, so this is most of the speed."""
         H, W = self.I.shape[-2:]
         if p.ndim != 3 or tuple(p.shape[-2:]) != (H, W):
             raise ValueError(f"p must be (B, {H}, {W}) maps, got shape {tuple(p.shape)}")
-        B, r = p.shape[0], self.radius
         p = p.float()
-        mean_p = box_mean(p, r)  # (B, H, W)
-        Ip = (self.I[None] * p[:, None]).reshape(B * 3, H, W)
-        cov_Ip = box_mean(Ip, r).reshape(B, 3, H, W) - self.mean_I[None] * mean_p[:, None]
-        a = torch.einsum("hwij,bjhw->bihw", self.inv_sigma, cov_Ip)  # (B, 3, H, W) per-window slopes
-        b = mean_p - (a * self.mean_I[None]).sum(1)  # (B, H, W) per-window offsets
-        mean_a = box_mean(a.reshape(B * 3, H, W), r).reshape(B, 3, H, W)
-        return (mean_a * self.I[None]).sum(1) + box_mean(b, r)
+        if support <= 0:
+            return self._filter(p, slice(None), slice(None))
+        out = p.clone()
+        m = 3 * self.radius + 1
+        for b in range(p.shape[0]):
+            on = p[b] > support
+            if not on.any():
+                continue
+            rows, cols = on.any(1).nonzero()[:, 0], on.any(0).nonzero()[:, 0]
+            ys = slice(max(0, int(rows[0]) - m), min(H, int(rows[-1]) + m + 1))
+            xs = slice(max(0, int(cols[0]) - m), min(W, int(cols[-1]) + m + 1))
+            out[b, ys, xs] = self._filter(p[b: b + 1, ys, xs], ys, xs)[0]
+        return out
+
+    def _filter(self, p: torch.Tensor, ys: slice, xs: slice) -> torch.Tensor:
+        """The filter on (B, h, w) maps over the window (ys, xs) of the guide."""
+        B, (h, w), r = p.shape[0], p.shape[-2:], self.radius
+        I, mean_I, inv_sigma = self.I[:, ys, xs], self.mean_I[:, ys, xs], self.inv_sigma[..., ys, xs]
+        mean_p = box_mean(p, r)  # (B, h, w)
+        Ip = (I[None] * p[:, None]).reshape(B * 3, h, w)
+        cov_Ip = box_mean(Ip, r).reshape(B, 3, h, w) - mean_I[None] * mean_p[:, None]
+        a = (inv_sigma[None] * cov_Ip[:, None]).sum(2)  # (B, 3, h, w) per-window slopes
+        b = mean_p - (a * mean_I[None]).sum(1)  # (B, h, w) per-window offsets
+        mean_a = box_mean(a.reshape(B * 3, h, w), r).reshape(B, 3, h, w)
+        return (mean_a * I[None]).sum(1) + box_mean(b, r)
+
+
+def _inverse_3x3(m: torch.Tensor) -> torch.Tensor:
+    """Inverse of (3, 3, H, W) matrices by cofactors: elementwise over the pixels, several times
+    faster on a CPU than a batched ``torch.linalg.inv`` of (H*W, 3, 3)."""
+    cof = torch.empty_like(m)
+    for i in range(3):
+        for j in range(3):
+            r0, r1 = [k for k in range(3) if k != i]
+            c0, c1 = [k for k in range(3) if k != j]
+            cof[j, i] = (-1) ** (i + j) * (m[r0, c0] * m[r1, c1] - m[r0, c1] * m[r1, c0])  # adjugate: transposed
+    det = (m[0] * cof[:, 0]).sum(0)
+    return cof / det

@@ -41,6 +41,8 @@ from .umpe import UMPE
 NO_OBJ_LOGIT = -1024.0
 # The guided filter's output is a fit, not a probability: clamped to [floor, 1 - floor] before the logit.
 GUIDED_PROB_FLOOR = 1e-4
+# Filtered only around each mask's probabilities above this (GuidedFilter's crop; below it stays bilinear).
+GUIDED_SUPPORT = 1e-3
 
 
 @dataclass
@@ -381,7 +383,7 @@ class SAM4DLite(nn.Module):
         if cfg.guided_radius <= 0 or frame.guide is None or len(up) == 0:
             return up
         filt = frame.cache("guided_filter", lambda: GuidedFilter(frame.guide, cfg.guided_radius, cfg.guided_eps))
-        q = filt(torch.sigmoid(up).cpu()).to(up.device)
+        q = filt(torch.sigmoid(up).cpu(), support=GUIDED_SUPPORT).to(up.device)
         return torch.logit(q.clamp(GUIDED_PROB_FLOOR, 1 - GUIDED_PROB_FLOOR))
 
     def parameter_counts(self) -> dict[str, int]:

@@ -109,3 +109,13 @@ def test_model_output_masks_follow_the_image_and_radius_zero_is_bilinear():
     assert iou(guided[0] > 0, truth) > iou(bilinear[0] > 0, truth) + 0.05
     assert "guided_filter" in frame._cache  # the image terms are computed once per frame
     assert model.upsample_image_logits(coarse[:0], frame).shape == (0, 64, 64)
+
+
+def test_filtering_around_each_mask_only_is_exact():
+    rng = np.random.default_rng(1)
+    I = (rng.random((40, 50, 3)) * 255).astype(np.uint8)
+    p = torch.zeros(3, 40, 50)
+    p[0, 5:12, 30:41] = torch.rand(7, 11)  # one blob
+    p[1, 0:4, 0:6] = 1.0  # one at the image corner
+    f = GuidedFilter(I, 3, 1e-4)
+    torch.testing.assert_close(f(p, support=1e-3), f(p), atol=1e-5, rtol=0)
