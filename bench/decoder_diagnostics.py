@@ -3,8 +3,9 @@
     python bench/decoder_diagnostics.py [--checkpoint CKPT] [--sequences 3]
 
 1. ``stride4_ceiling``: the mean IoU that *perfect* logits at the decoder's output resolution
-   (stride 4 of the model image) reach after the predictor's upsampling, on the test split's
-   evaluated objects; and the same at stride 2. No model involved: it bounds every image mIoU.
+   (stride 4 of the model image) reach after bilinear upsampling, on the test split's evaluated
+   objects; the same at stride 2; and at stride 4 with the predictor's guided upsampling
+   (``guided_upsampling.py``). No model involved: it bounds every image mIoU.
 2. ``redecode``: the decoder as a refiner of its own masks. On one frame, with the true masks as
    the first carried prompt and no memory, the output is fed back as the next carried prompt on
    the *same* frame, six times. A stable refiner keeps its IoU; tracking compounds whatever is
@@ -33,7 +34,8 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
     from sam4d_lite import evaluate as E
     from sam4d_lite.metrics import iou
-    from sam4d_lite.model import FrameInput
+    from sam4d_lite.guided_upsampling import GuidedFilter
+    from sam4d_lite.model import GUIDED_SUPPORT, FrameInput
 
     pred = E.build_predictor(a.checkpoint, "sam4d", "cpu")
     model = pred.model.eval()
@@ -41,8 +43,9 @@ def main(argv=None) -> dict:
     seqs = [E.within_lidar_range(s, model.config.point_range)
             for s in E.load_sequences(None, "test", 20, a.sequences, progress=False)]
 
+    cfg = model.config
     ceiling = {}
-    for stride in (4, 2):
+    for stride, guided in ((4, False), (2, False), (4, True)):
         vals, small = [], []
         for s in seqs:
             for o in E.select_objects(s, "FRONT"):
@@ -51,12 +54,17 @@ def main(argv=None) -> dict:
                     if g.sum() < 20:
                         continue
                     lo = _area(_area(g, S).numpy(), S // stride)
-                    up = F.interpolate(((lo - 0.5) * 20)[None, None], size=g.shape, mode="bilinear")[0, 0].numpy() > 0
+                    up = F.interpolate(((lo - 0.5) * 20)[None, None], size=g.shape, mode="bilinear")[0]
+                    if guided:
+                        filt = GuidedFilter(s.frames[t].images["FRONT"], cfg.guided_radius, cfg.guided_eps)
+                        up = torch.logit(filt(torch.sigmoid(up), support=GUIDED_SUPPORT).clamp(1e-4, 1 - 1e-4))
+                    up = up[0].numpy() > 0
                     vals.append(iou(up, g))
                     if g.sum() < 300:
                         small.append(iou(up, g))
-        ceiling[f"stride_{stride}"] = {"mean_iou": round(float(np.mean(vals)), 3),
-                                       "mean_iou_under_300_px": round(float(np.mean(small)), 3), "n": len(vals)}
+        ceiling[f"stride_{stride}" + ("_guided" if guided else "")] = {
+            "mean_iou": round(float(np.mean(vals)), 3), "mean_iou_under_300_px": round(float(np.mean(small)), 3),
+            "n": len(vals)}
 
     hist = {m: np.zeros(a.passes + 1) for m in ("img", "pts")}
     dy = np.zeros(a.passes + 1)

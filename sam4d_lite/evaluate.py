@@ -707,7 +707,9 @@ numbers of this run. What to keep in mind when reading them:
   modality moved to the other by the calibration, as a dense prompt there (`mask_transfer.py`: on a
   frame prompted in one modality, for an object absent from one modality's carry, and as a second
   image pass on every tracked frame). The cross-modal figures of Table 1 rest on it; `evaluate
-  --cross-rounds 0 --no-cross-pickup --cross-refine` gives the decoder alone.
+  --cross-rounds 0 --no-cross-pickup --cross-refine` gives the decoder alone. And the image masks
+  reach the camera's resolution by a guided filter along the image's edges instead of bilinearly
+  (`guided_upsampling.py`; `SAM4DConfig(guided_radius=0)` for SAM2's bilinear upsampling).
 - The ablation models (camera-only, LiDAR-only, fine-tuned, low resolution) are not trained from
   scratch as the paper's are: each starts from the full model's weights (`train --init`) and trains
   for 80-100 more steps in its own setting. They have seen more steps than the full model, which
