@@ -34,8 +34,7 @@ def main(argv=None) -> dict:
     a = p.parse_args(argv)
     from sam4d_lite import evaluate as E
     from sam4d_lite.metrics import iou
-    from sam4d_lite.guided_upsampling import GuidedFilter
-    from sam4d_lite.model import GUIDED_SUPPORT, FrameInput
+    from sam4d_lite.model import FrameInput
 
     pred = E.build_predictor(a.checkpoint, "sam4d", "cpu")
     model = pred.model.eval()
@@ -43,8 +42,7 @@ def main(argv=None) -> dict:
     seqs = [E.within_lidar_range(s, model.config.point_range)
             for s in E.load_sequences(None, "test", 20, a.sequences, progress=False)]
 
-    cfg = model.config
-    ceiling = {}
+    ceiling, frames = {}, {}
     for stride, guided in ((4, False), (2, False), (4, True)):
         vals, small = [], []
         for s in seqs:
@@ -54,11 +52,14 @@ def main(argv=None) -> dict:
                     if g.sum() < 20:
                         continue
                     lo = _area(_area(g, S).numpy(), S // stride)
-                    up = F.interpolate(((lo - 0.5) * 20)[None, None], size=g.shape, mode="bilinear")[0]
-                    if guided:
-                        filt = GuidedFilter(s.frames[t].images["FRONT"], cfg.guided_radius, cfg.guided_eps)
-                        up = torch.logit(filt(torch.sigmoid(up), support=GUIDED_SUPPORT).clamp(1e-4, 1 - 1e-4))
-                    up = up[0].numpy() > 0
+                    if guided:  # the predictor's own upsampling, with the frame's camera image as the guide
+                        key = (id(s), t)
+                        if key not in frames:
+                            with torch.inference_mode():
+                                frames[key] = model.encode_frame(FrameInput.from_sequence(s, t))
+                        up = model.upsample_image_logits(((lo - 0.5) * 20)[None], frames[key])[0].numpy() > 0
+                    else:
+                        up = F.interpolate(((lo - 0.5) * 20)[None, None], size=g.shape, mode="bilinear")[0, 0].numpy() > 0
                     vals.append(iou(up, g))
                     if g.sum() < 300:
                         small.append(iou(up, g))

@@ -5,10 +5,12 @@ in its colour form).
 **This is sam4d-lite's addition, not the paper's.** SAM2 (and so SAM4D) upsamples its low-resolution
 mask logits bilinearly to the image size; its masks come out at stride 4 of a 1024-pixel image. Ours
 come out at stride 4 of a 256-pixel one, where a car 100-300 pixels large is a few mask cells across
-and a bilinear boundary cuts its corners off. Measured on the val split's objects of at least 100
-pixels (their true masks taken to stride-4 logits as ``mask_to_logits`` does, then back to the
-camera's resolution): bilinear 0.844 mean IoU (0.768 under 300 pixels), guided (radius 2,
-eps 1e-4) 0.890 (0.808). No learning: the filter fits, in each (2r+1)^2 window, the mask
+and a bilinear boundary cuts its corners off. The true masks of the test split's objects of at
+least 100 pixels, taken to stride-4 logits as ``mask_to_logits`` does and back to the camera's
+resolution, overlap the originals at mean IoU 0.833 bilinearly and 0.885 guided (radius 3, eps 1e-4;
+under 300 pixels 0.727 and 0.791). The radius was chosen on the val split, end to end (semi mask
+image mIoU 52.0 bilinear, 56.3 at radius 2, 57.6 at radius 3; radius 4 was below 3). No learning:
+the filter fits, in each (2r+1)^2 window, the mask
 probability as a linear function of the pixel's colour (ridge regression, ``eps`` the ridge), and
 averages the fits of the windows covering each pixel, so a boundary that the coarse mask puts a
 pixel or two off moves to where the colour changes.
@@ -39,10 +41,13 @@ def box_mean(x: torch.Tensor, radius: int) -> torch.Tensor:
     rows = c[..., 2 * r + 1:] - c[..., : W]
     c = F.pad(rows, (0, 0, r + 1, r)).cumsum(-2)
     sums = c[..., 2 * r + 1:, :] - c[..., : H, :]
-    def count(n):  # pixels of a clipped 1D window around each index
-        i = torch.arange(n, dtype=torch.float64)
-        return (i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1
-    return (sums / (count(H)[:, None] * count(W)[None])).to(x.dtype)
+    return (sums / (_window_counts(H, r)[:, None] * _window_counts(W, r)[None])).to(x.dtype)
+
+
+def _window_counts(n: int, r: int) -> torch.Tensor:
+    """(n,) pixels in the window of radius r around each index of a line of n, clipped at its ends."""
+    i = torch.arange(n, dtype=torch.float64)
+    return (i + r).clamp(max=n - 1) - (i - r).clamp(min=0) + 1
 
 
 class GuidedFilter:
