@@ -17,6 +17,7 @@ segment; 256 keeps the generator's camera resolution.
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field, replace
 from typing import Callable
 
@@ -43,6 +44,10 @@ NO_OBJ_LOGIT = -1024.0
 GUIDED_PROB_FLOOR = 1e-4
 # Filtered only around each mask's probabilities above this (GuidedFilter's crop; below it stays bilinear).
 GUIDED_SUPPORT = 1e-3
+# A pixel is in the guided mask from this filtered value on (the returned logits are 0 there). Below
+# 0.5 for the reason of MASK_CELL_COVER: upsampling a coarse mask thins small shapes. On val (semi,
+# 6 sequences) 0.4 against 0.5: first-frame mask 57.6 -> 59.0, box 53.5 -> 55.3, 1 click 48.8 -> 49.0.
+GUIDED_THRESHOLD = 0.4
 
 
 @dataclass
@@ -376,7 +381,8 @@ class SAM4DLite(nn.Module):
     def upsample_image_logits(self, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
         """(B, 4h, 4w) stride-4 logits -> (B, H, W) at the camera's resolution: bilinear, then (with
         ``guided_radius`` > 0 and the frame's camera image) the probabilities guided-filtered along
-        the image's edges (``guided_upsampling.py``) and returned as logits again."""
+        the image's edges (``guided_upsampling.py``) and returned as logits again, shifted so that 0
+        is ``GUIDED_THRESHOLD``."""
         H, W = frame.camera.orig_hw
         up = F.interpolate(logits[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
         cfg = self.config
@@ -384,7 +390,7 @@ class SAM4DLite(nn.Module):
             return up
         filt = frame.cache("guided_filter", lambda: GuidedFilter(frame.guide, cfg.guided_radius, cfg.guided_eps))
         q = filt(torch.sigmoid(up).cpu(), support=GUIDED_SUPPORT).to(up.device)
-        return torch.logit(q.clamp(GUIDED_PROB_FLOOR, 1 - GUIDED_PROB_FLOOR))
+        return torch.logit(q.clamp(GUIDED_PROB_FLOOR, 1 - GUIDED_PROB_FLOOR)) - math.log(GUIDED_THRESHOLD / (1 - GUIDED_THRESHOLD))
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per component, as supp. A lists them (a shared module, the UMPE inside the
