@@ -107,6 +107,12 @@ def test_model_output_masks_follow_the_image_and_radius_zero_is_bilinear():
         return float((a & b).sum() / (a | b).sum())
 
     assert iou(guided[0] > 0, truth) > iou(bilinear[0] > 0, truth) + 0.05
+    # the logits are the filter's output, clamped, with 0 at GUIDED_THRESHOLD
+    from sam4d_lite.model import GUIDED_PROB_FLOOR, GUIDED_THRESHOLD
+
+    q = GuidedFilter(frame.guide, 3, SAM4DConfig().guided_eps)(torch.sigmoid(bilinear))
+    expect = torch.logit(q.clamp(GUIDED_PROB_FLOOR, 1 - GUIDED_PROB_FLOOR)) - torch.logit(torch.tensor(GUIDED_THRESHOLD))
+    torch.testing.assert_close(guided, expect, atol=1e-3, rtol=0)
     assert "guided_filter" in frame._cache  # the image terms are computed once per frame
     assert model.upsample_image_logits(coarse[:0], frame).shape == (0, 64, 64)
 
