@@ -238,4 +238,19 @@ def my_model_pixels(uv, sx, sy):
 
 check("model_pixels", my_model_pixels)
 
+# %% Exercise: a box mean. The decoder's image masks come out at stride 4; the predictor brings them
+# to the camera's resolution with a guided filter (`sam4d_lite/guided_upsampling.py`), which is built
+# from window means: the mean over the (2r+1) x (2r+1) window around each pixel, where a window that
+# crosses the image border averages only the pixels it holds. Complete `my_box_mean(x, radius)` for
+# (C, H, W) maps (a loop is fine; the library uses cumulative sums). Checked against
+# `sam4d_lite.guided_upsampling.box_mean`.
+
+
+def my_box_mean(x, radius):
+    # x: (C, H, W) float tensor -> (C, H, W) window means
+    raise NotImplementedError
+
+
+check("box_mean", my_box_mean)
+
 nb.finish(args)

@@ -390,6 +390,7 @@ def _register_all() -> None:
 
     from . import geometry, metrics, sparse, train, umpe
     from .geometry import lift, project, relative_pose
+    from .guided_upsampling import box_mean
     from .mcma import align_memory as _align_memory
     from .memory import MemoryBank, MemoryEntry
     from .model import camera_to_model_pixels
@@ -760,6 +761,34 @@ def _register_all() -> None:
                     lambda uv, sx, sy: uv * uv.new_tensor([sx, sy]),
                     "pixel centres sit at integer coordinates: pixel u covers [u - 0.5, u + 0.5], so it maps "
                     "to (u + 0.5) * s - 0.5, not u * s",
+                ),
+            ),
+        )
+    )
+
+    def box_inputs(rng, trial):
+        C, H, W = (1, 4, 5) if trial == 0 else (int(rng.integers(1, 4)), int(rng.integers(3, 30)), int(rng.integers(3, 30)))
+        return (torch.tensor(rng.random((C, H, W)), dtype=torch.float32), int(rng.integers(1, 4))), {}
+
+    def box_mean_zero_padded(x, radius):
+        k = 2 * radius + 1
+        return torch.nn.functional.avg_pool2d(x[None], k, stride=1, padding=radius, count_include_pad=True)[0]
+
+    register(
+        Exercise(
+            "box_mean",
+            box_mean,
+            box_inputs,
+            notebook="05_prompts_decoder",
+            rtol=1e-5,
+            atol=1e-6,
+            summary="box_mean(x (C,H,W), radius) -> (C,H,W): mean over the (2r+1)^2 window around each pixel, "
+            "windows clipped at the border averaging the pixels they hold",
+            mistakes=(
+                (
+                    box_mean_zero_padded,
+                    "near the border the window holds fewer pixels: divide by how many it holds, not by "
+                    "(2r+1)^2 (that averages in zeros from outside the image and darkens the edges)",
                 ),
             ),
         )

@@ -27,6 +27,7 @@ def test_the_notebooks_exercises_are_registered():
         "relative_pose",
         "align_memory",
         "model_pixels",
+        "box_mean",
         "focal_loss",
         "dice_loss",
         "boundary_map",
