@@ -3,9 +3,10 @@
     python bench/decoder_diagnostics.py [--checkpoint CKPT] [--sequences 3]
 
 1. ``stride4_ceiling``: the mean IoU that *perfect* logits at the decoder's output resolution
-   (stride 4 of the model image) reach after bilinear upsampling, on the test split's evaluated
-   objects; the same at stride 2; and at stride 4 with the predictor's guided upsampling
-   (``guided_upsampling.py``). No model involved: it bounds every image mIoU.
+   (stride 4 of the model image, at the side the predictor runs it at) reach after bilinear
+   upsampling, on the test split's evaluated objects; the same at stride 2; and at stride 4 with
+   the predictor's guided upsampling (``guided_upsampling.py``). No model involved: it bounds every
+   image mIoU.
 2. ``redecode``: the decoder as a refiner of its own masks. On one frame, with the true masks as
    the first carried prompt and no memory, the output is fed back as the next carried prompt on
    the *same* frame, six times. A stable refiner keeps its IoU; tracking compounds whatever is
@@ -38,7 +39,7 @@ def main(argv=None) -> dict:
 
     pred = E.build_predictor(a.checkpoint, "sam4d", "cpu")
     model = pred.model.eval()
-    S = model.config.image_size
+    S = pred.image_size  # the side the predictor runs the model at (test_image_size)
     seqs = [E.within_lidar_range(s, model.config.point_range)
             for s in E.load_sequences(None, "test", 20, a.sequences, progress=False)]
 
@@ -56,7 +57,7 @@ def main(argv=None) -> dict:
                         key = (id(s), t)
                         if key not in frames:
                             with torch.inference_mode():
-                                frames[key] = model.encode_frame(FrameInput.from_sequence(s, t))
+                                frames[key] = model.encode_frame(FrameInput.from_sequence(s, t), image_size=S)
                         up = model.upsample_image_logits(((lo - 0.5) * 20)[None], frames[key])[0].numpy() > 0
                     else:
                         up = F.interpolate(((lo - 0.5) * 20)[None, None], size=g.shape, mode="bilinear")[0, 0].numpy() > 0
@@ -78,7 +79,7 @@ def main(argv=None) -> dict:
                    if (fr.instance_maps["FRONT"] == o.obj_id).sum() > 100 and (fr.point_instance == o.obj_id).sum() > 20]
             if not ids:
                 continue
-            feats = model.encode_frame(FrameInput.from_sequence(s, t))
+            feats = model.encode_frame(FrameInput.from_sequence(s, t), image_size=S)
             h4 = feats.image.s4.shape[-1]
             gi = [fr.instance_maps["FRONT"] == i for i in ids]
             gp = [fr.point_instance == i for i in ids]

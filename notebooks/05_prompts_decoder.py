@@ -134,7 +134,7 @@ nb.print_table(rows, fmt=".1f")
 nb.section("inside the decoder")
 frame = predictor.frame_features(state, 0)
 cam = seq.cameras["FRONT"]
-S = model.config.image_size
+S = frame.camera.image_size  # the side the predictor runs the model at (test_image_size)
 uv_model = camera_to_model_pixels(torch.tensor(img_click, dtype=torch.float32), S / cam.width, S / cam.height)
 prompt = ObjectPrompt({"img": ModalityPrompt(points=uv_model, labels=torch.tensor([1]))})
 sparse, dense, fields = model.prompt_encoder([prompt], frame)

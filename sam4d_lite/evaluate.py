@@ -559,13 +559,16 @@ def run_all(args) -> dict:
         "variant", note)
 
     # Table 5: input resolution.
-    rows = [dict(mask_row, variant=f"{full.model.config.image_size}px / {full.model.config.voxel_size} m",
-                 paper_key="high-res")]
+    def res_label(pred) -> str:  # trained side, and the side the predictor runs it at when another
+        cfg = pred.model.config
+        ran = f" (run at {pred.image_size})" if pred.image_size != cfg.image_size else ""
+        return f"{cfg.image_size}px{ran} / {cfg.voxel_size} m"
+
+    rows = [dict(mask_row, variant=res_label(full), paper_key="high-res")]
     path, note = _variant_path(args, "low-res"), None
     if path is not None:
         lo = _predictor(args, str(path), "sam4d")
-        rows.insert(0, dict(semi_mask(lo, seqs, f"{lo.model.config.image_size}px / {lo.model.config.voxel_size} m"),
-                            paper_key="low-res"))
+        rows.insert(0, dict(semi_mask(lo, seqs, res_label(lo)), paper_key="low-res"))
     else:
         note = "low resolution: no checkpoint (train --image-size 192 --voxel-size 0.35)"
     add("resolution", "Input resolution (first-frame mask)", "Table 5", rows, "variant", note)
@@ -710,6 +713,10 @@ numbers of this run. What to keep in mind when reading them:
   --cross-rounds 0 --no-cross-pickup --cross-refine` gives the decoder alone. And the image masks
   reach the camera's resolution by a guided filter along the image's edges instead of bilinearly
   (`guided_upsampling.py`; `SAM4DConfig(guided_radius=0)` for SAM2's bilinear upsampling).
+  Last, the predictor runs the model at 1.25x the side it was trained at (`test_image_size`: the
+  full model and camera-only at 320 px on the 256 px camera, the low-resolution model at 240),
+  which gives every object more tokens and mask cells; `evaluate --image-size 256` runs the
+  trained side (the Table 5 rows name both sides).
 - The ablation models (camera-only, LiDAR-only, fine-tuned, low resolution) are not trained from
   scratch as the paper's are: each starts from the full model's weights (`train --init`) and trains
   for 80-100 more steps in its own setting. They have seen more steps than the full model, which
@@ -751,7 +758,7 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
 
 def build_predictor(checkpoint: str | None, variant: str, device: str, **predictor_kwargs):
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
-    (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``)."""
+    (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``image_size``)."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
@@ -769,7 +776,7 @@ def _predictor(args, checkpoint: str | None, variant: str):
     """``build_predictor`` with the command line's device, overlap and cross-modal transfer rules."""
     return build_predictor(checkpoint, variant, args.device, non_overlap=not args.allow_overlap,
                            cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
-                           cross_refine=tuple(args.cross_refine))
+                           cross_refine=tuple(args.cross_refine), image_size=args.image_size)
 
 
 def evaluate(args) -> dict:
@@ -826,6 +833,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cross-refine", nargs="*", choices=("img", "pts"), default=list(CROSS_REFINE),
                    help="modalities re-decoded on tracked frames with the other's mask moved across "
                         f"(default {' '.join(CROSS_REFINE)}; none given: the paper's predictor)")
+    p.add_argument("--image-size", type=int, default=None,
+                   help="side of the model image the predictor runs at (default: the checkpoint's "
+                        "test_image_size, else its trained image_size; every model of the run)")
     p.add_argument("--lidar-scope", choices=("model", "sensor"), default="model",
                    help="score LiDAR points inside the model's voxel grid (default) or every point of the sensor")
     p.add_argument("--max-prompted", type=int, default=4, help="offline/online: prompted frames budget")

@@ -48,6 +48,11 @@ GUIDED_SUPPORT = 1e-3
 # 0.5 for the reason of MASK_CELL_COVER: upsampling a coarse mask thins small shapes. On val (semi,
 # 6 sequences) 0.4 against 0.5: first-frame mask 57.6 -> 59.0, box 53.5 -> 55.3, 1 click 48.8 -> 49.0.
 GUIDED_THRESHOLD = 0.4
+# The lite config's test side over its trained side (SAM4DConfig.test_image_size). The shipped model
+# (trained at 256) on val, semi-supervised image / LiDAR mIoU, first-frame mask, box and 1 click summed
+# over both modalities: 256 px 338.8, 288 px 342.2, 320 px 362.3, 352 px 363.8, 384 px 362.8; 320
+# costs 1.56x the pixels of 256 where 352 costs 1.89x.
+TEST_SCALE = 1.25
 
 
 @dataclass
@@ -77,6 +82,11 @@ class SAM4DConfig:
     # radius 0 is bilinear, as SAM2. Radius and ridge chosen on the val split.
     guided_radius: int = 3
     guided_eps: float = 1e-4
+    # Our addition: the side the predictor runs the model at (0: ``image_size``, the trained one). The
+    # encoders are convolutions and the position embedding is resized (bicubic), so a model trained
+    # at 256 runs at 320 on the camera's 256 px image upsampled: every object covers more stride-16
+    # tokens and stride-4 mask cells. See SAM4DPredictor for what it measured.
+    test_image_size: int = 0
 
     def __post_init__(self):
         self.modalities = tuple(self.modalities)
@@ -85,10 +95,15 @@ class SAM4DConfig:
             raise ValueError(f"modalities must be a non-empty subset of {MODALITIES}, got {self.modalities}")
         if self.image_size % 16:
             raise ValueError(f"image_size must be a multiple of 16, got {self.image_size}")
+        if self.test_image_size < 0 or self.test_image_size % 16:
+            raise ValueError(f"test_image_size must be 0 or a multiple of 16, got {self.test_image_size}")
         self.point_range = tuple(tuple(float(v) for v in r) for r in self.point_range)
 
     @classmethod
     def lite(cls, **overrides) -> "SAM4DConfig":
+        """The shipped size; the predictor runs it at 1.25x the trained side (``test_image_size``)."""
+        side = overrides.get("image_size", cls.image_size)
+        overrides.setdefault("test_image_size", 16 * round(side * TEST_SCALE / 16))
         return cls(**overrides)
 
     @classmethod
@@ -243,8 +258,11 @@ class SAM4DLite(nn.Module):
         return next(self.parameters()).device
 
     # ------------------------------------------------------------------------------ encoders
-    def encode_frame(self, frame: FrameInput, recompute: bool = False) -> FrameFeatures:
+    def encode_frame(self, frame: FrameInput, recompute: bool = False, image_size: int | None = None) -> FrameFeatures:
         """Run the encoders of every modality once and compute the frame's UMPE positions.
+
+        ``image_size``: the side S of the model image (default: the config's ``image_size``); every
+        later step reads it from the frame (``FrameFeatures.camera.image_size``).
 
         ``recompute`` (training): the encoders keep no activations for the backward pass and run
         again during it (activation checkpointing): a clip's frames are all alive until its loss is
@@ -269,7 +287,9 @@ class SAM4DLite(nn.Module):
             if frame.image is None or frame.K is None or frame.camera_to_lidar is None:
                 raise ValueError("this model needs a camera: FrameInput.image, .K and .camera_to_lidar must be set")
             H, W = frame.image.shape[:2]
-            S = cfg.image_size
+            S = cfg.image_size if image_size is None else int(image_size)
+            if S <= 0 or S % 16:
+                raise ValueError(f"image_size must be a positive multiple of 16, got {image_size}")
             c2l = torch.as_tensor(geometry.check_rigid(frame.camera_to_lidar, "camera_to_lidar"), dtype=torch.float32)
             K = scale_intrinsics(torch.as_tensor(np.asarray(frame.K), dtype=torch.float32), S / W, S / H)
             camera = CameraGeometry(frame.camera_name, K.to(dev), c2l.to(dev), S, (H, W))
@@ -375,7 +395,7 @@ class SAM4DLite(nn.Module):
         return mask_carry.carry_prompts({m: prev_masks[m] for m in self.modalities}, prev_scores, prev.points,
                                         prev.lidar_to_world, frame.points, frame.lidar_to_world,
                                         use_ego_motion=self.config.use_ego_motion, flow=flow,
-                                        image_size=self.config.image_size)
+                                        image_size=frame.camera.image_size if frame.camera else None)
 
     # ------------------------------------------------------------------------------ helpers
     def upsample_image_logits(self, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:

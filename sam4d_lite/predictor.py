@@ -114,11 +114,17 @@ class SAM4DPredictor:
         when both took it (semi mask 43.7 / 57.8 -> 48.3 / 56.7), and raised both when only the
         image did (-> 47.9 / 60.5; one click 35.5 / 51.3 -> 40.4 / 51.5). It costs one more decoder
         pass per tracked frame.
+      image_size: the side of the square model image the predictor runs the model at (default: the
+        config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
+        is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
+        object covers 1.56x as many tokens and mask cells. The shipped model, on val, semi-supervised
+        image / LiDAR mIoU: first-frame mask 59.0 / 62.8 at 256 -> 65.0 / 69.0 at 320, box 55.3 / 59.3
+        -> 59.9 / 61.7, 1 click 49.0 / 53.4 -> 51.3 / 55.4 (``model.TEST_SCALE`` has the sweep).
     """
 
     def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
                  non_overlap: bool = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
-                 cross_refine: tuple[str, ...] = CROSS_REFINE):
+                 cross_refine: tuple[str, ...] = CROSS_REFINE, image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -130,6 +136,10 @@ class SAM4DPredictor:
         if bad or isinstance(cross_refine, str):
             raise ValueError(f"cross_refine must be a tuple of modalities ('img', 'pts'), got {cross_refine!r}")
         self.cross_refine = tuple(cross_refine) if both else ()
+        cfg = model.config
+        self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
+        if self.image_size % 16:
+            raise ValueError(f"image_size must be a multiple of 16, got {image_size}")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.modalities = model.modalities
@@ -172,7 +182,8 @@ class SAM4DPredictor:
         if frame_idx in state.features:
             state.features.move_to_end(frame_idx)
             return state.features[frame_idx]
-        feats = self.model.encode_frame(FrameInput.from_sequence(state.sequence, frame_idx, state.camera))
+        feats = self.model.encode_frame(FrameInput.from_sequence(state.sequence, frame_idx, state.camera),
+                                        image_size=self.image_size)
         state.features[frame_idx] = feats
         while len(state.features) > state.cache_size:
             state.features.popitem(last=False)
@@ -195,7 +206,7 @@ class SAM4DPredictor:
         W, H = cam.width, cam.height
         if (uv[:, 0] < -0.5).any() or (uv[:, 0] > W - 0.5).any() or (uv[:, 1] < -0.5).any() or (uv[:, 1] > H - 0.5).any():
             raise ValueError(f"`{name}` has pixels outside the {W}x{H} {state.camera} image: {uv.tolist()}")
-        S = self.model.config.image_size
+        S = self.image_size
         return camera_to_model_pixels(torch.tensor(uv, dtype=torch.float32), S / W, S / H)
 
     def add_new_points_or_box(self, state: InferenceState, frame_idx: int, obj_id: int, points=None, labels=None,
@@ -254,7 +265,7 @@ class SAM4DPredictor:
             cam = state.sequence.cameras[state.camera]
             if tuple(m.shape) != (cam.height, cam.width):
                 raise ValueError(f"`mask` must be ({cam.height}, {cam.width}) for img, got {tuple(m.shape)}")
-            S = self.model.config.image_size
+            S = self.image_size
             m = F.interpolate(m[None, None], size=(S, S), mode="bilinear", align_corners=False)[0, 0]
         elif tuple(m.shape) != (len(fr.points),):
             raise ValueError(f"`mask` must be ({len(fr.points)},) for pts, got {tuple(m.shape)}")

@@ -468,6 +468,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
 
     from .data import ClipDataset
 
+    cap_heap_growth()
     rank, world = _dist_info()
     if world > 1 and not dist.is_initialized():
         dist.init_process_group("nccl" if device.startswith("cuda") else "gloo")
@@ -575,6 +576,28 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     if world > 1:
         dist.barrier()
     return ckpt_path, model
+
+
+# glibc's malloc serves a large block from its heap once a block of that size has been freed (the mmap
+# threshold rises with every freed mmapped block, up to 32 MiB), so the tensors one step frees stay in
+# the heap, fragmented, and the process grows from step to step. A fixed threshold sends every block
+# over it to mmap, given back to the system when freed. Measured over 30 stage-2 steps (clips of 4
+# frames, 12 objects): peak RSS 4.37 -> 3.54 GB at the same speed; 128 KiB reaches 3.29 GB, 33% slower
+# (every block a fresh mapping to fault in).
+MMAP_THRESHOLD = 4 << 20
+
+
+def cap_heap_growth(threshold: int = MMAP_THRESHOLD) -> bool:
+    """Fix glibc's mmap threshold (``mallopt(M_MMAP_THRESHOLD)``) for the rest of the process.
+    Returns False, changing nothing, where the C library is not glibc."""
+    import ctypes
+    import ctypes.util
+
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6")
+        return bool(libc.mallopt(-3, int(threshold)))  # -3: M_MMAP_THRESHOLD in glibc's malloc.h
+    except (OSError, AttributeError):
+        return False
 
 
 def peak_rss_mb() -> float:

@@ -270,3 +270,27 @@ def test_objects_tracked_together_share_no_point(seq, non_overlap):
         assert shared == 0
     else:
         assert shared > 0, "the untrained model's masks overlap, else this test would be vacuous"
+
+
+def test_the_predictor_runs_the_model_at_its_test_resolution(seq):
+    """``test_image_size``: a model trained at 64 px runs at 96; every stride-4 map, the carry's flow
+    and the prompts' pixels follow the frame's side, and masks still come back at the camera's size."""
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config(test_image_size=96))
+    pred = SAM4DPredictor(model)
+    assert pred.image_size == 96 and SAM4DPredictor(model, image_size=80).image_size == 80
+    state = pred.init_state(seq)
+    oid, u, v = _some_instance(seq)
+    pred.add_new_points_or_box(state, 0, oid, points=[[u, v]], labels=[1])
+    frames = list(pred.propagate_in_video(state))
+    feats = pred.frame_features(state, 1)
+    assert feats.camera.image_size == 96 and feats.image.s4.shape[-2:] == (24, 24)
+    H, W = seq.frames[0].images["FRONT"].shape[:2]
+    assert len(frames) == seq.num_frames and frames[-1][2]["img"].shape[-2:] == (H, W)
+    # The click lands on the same camera pixel at either side: model pixels scale with the side.
+    at_64 = SAM4DPredictor(SAM4DLite(tiny_config()))._to_model_pixels(np.array([[u, v]]), state, "points")
+    assert torch.allclose(pred._to_model_pixels(np.array([[u, v]]), state, "points") + 0.5, (at_64 + 0.5) * 1.5)
+    with pytest.raises(ValueError, match="test_image_size"):
+        tiny_config(test_image_size=90)
+    with pytest.raises(ValueError, match="image_size"):
+        SAM4DPredictor(model, image_size=90)

@@ -1,7 +1,9 @@
 """Training: prompt simulation, losses, the loop (loss goes down, resume is exact, DDP keeps ranks equal)."""
 
 import os
+import platform
 import socket
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -249,3 +251,31 @@ def test_recomputed_encoders_give_the_same_loss_and_gradients(seq_dir):
     assert g0.keys() == g1.keys() and any(n.startswith(("image_encoder", "lidar_encoder")) for n in g0)
     for n in g0:
         torch.testing.assert_close(g1[n], g0[n], atol=1e-5, rtol=1e-4, msg=n)
+
+
+_HEAP_PROBE = """
+import ctypes, sys
+from sam4d_lite.train import cap_heap_growth
+libc = ctypes.CDLL("libc.so.6")
+libc.malloc.restype, libc.free.argtypes = ctypes.c_void_p, [ctypes.c_void_p]
+rss = lambda: int(open("/proc/self/statm").read().split()[1]) * 4096
+if sys.argv[1] == "capped":
+    assert cap_heap_growth()
+n = 24 << 20
+base = rss()
+for _ in range(2):  # the second block of a size seen before comes from the heap unless capped
+    p = libc.malloc(n)
+    ctypes.memset(p, 1, n)
+    libc.free(p)
+print(rss() - base)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux") or platform.libc_ver()[0] != "glibc", reason="glibc only")
+def test_capped_heap_gives_freed_large_blocks_back():
+    import subprocess
+
+    kept = {mode: int(subprocess.run([sys.executable, "-c", _HEAP_PROBE, mode], capture_output=True, text=True,
+                                     check=True).stdout) for mode in ("default", "capped")}
+    assert kept["default"] > 16 << 20, "glibc's default keeps a freed 24 MiB block once its size was seen"
+    assert kept["capped"] < 4 << 20, kept
