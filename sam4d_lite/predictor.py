@@ -138,8 +138,8 @@ class SAM4DPredictor:
         self.cross_refine = tuple(cross_refine) if both else ()
         cfg = model.config
         self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
-        if self.image_size % 16:
-            raise ValueError(f"image_size must be a multiple of 16, got {image_size}")
+        if self.image_size <= 0 or self.image_size % 16:
+            raise ValueError(f"image_size must be a positive multiple of 16, got {image_size}")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.modalities = model.modalities

@@ -583,7 +583,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
 # the heap, fragmented, and the process grows from step to step. A fixed threshold sends every block
 # over it to mmap, given back to the system when freed. Measured over 30 stage-2 steps (clips of 4
 # frames, 12 objects): peak RSS 4.37 -> 3.54 GB at the same speed; 128 KiB reaches 3.29 GB, 33% slower
-# (every block a fresh mapping to fault in).
+# (every block a fresh mapping to fault in). The lite recipe's whole stage 2 (220 steps): 5.25 -> 4.14 GB.
 MMAP_THRESHOLD = 4 << 20
 
 
