@@ -49,7 +49,7 @@ def sparse_vs_dense(points, voxel_size=0.25, channels=16):
     conv(x)  # builds and caches the kernel map, as the encoder's first layer does
     t = time.perf_counter()
     for _ in range(5):
-        y = conv(x.replace(torch.randn_like(x.feats)))
+        conv(x.replace(torch.randn_like(x.feats)))
     sparse_ms = (time.perf_counter() - t) / 5 * 1000
     t = time.perf_counter()
     x2 = SparseTensor.from_voxels(vox, x.feats)

@@ -14,6 +14,7 @@ import tempfile
 from pathlib import Path
 
 import torch
+import torch.nn.functional as F
 
 from .model import SAM4DConfig, SAM4DLite
 
@@ -71,15 +72,21 @@ def load_matching(model: torch.nn.Module, state: dict) -> list[str]:
     (a camera-only model from the full one: its LiDAR branch is dropped, and the decoder's
     per-modality output tokens change count) needs this; a plain resume uses the strict load.
     A tensor grown along its last dimension keeps the old values in the overlap (a weight of a
-    new prompt-field channel starts as initialised, the others keep their training)."""
+    new prompt-field channel starts as initialised, the others keep their training); an image
+    position embedding of another grid is resized to the model's."""
 
     own = model.state_dict()
-    take, partial = {}, []
+    take, partial, resized = {}, [], []
     for k, v in state.items():
         if k not in own:
             continue
         if own[k].shape == v.shape:
             take[k] = v
+        elif k.endswith("pos_embed") and own[k].ndim == 4 and own[k].shape[:2] == v.shape[:2]:
+            # Another image side (``--init`` a 256 px model at ``--image-size 320``): the grid is
+            # resized as the image encoder itself resizes it for another input (bicubic).
+            take[k] = F.interpolate(v.float(), size=own[k].shape[-2:], mode="bicubic", align_corners=False)
+            resized.append(k)
         elif own[k].ndim == v.ndim and own[k].ndim and own[k].shape[:-1] == v.shape[:-1]:
             # Grown along the last dim (a new prompt-field channel appended): copy the overlap.
             t = own[k].clone()
@@ -88,7 +95,7 @@ def load_matching(model: torch.nn.Module, state: dict) -> list[str]:
             take[k] = t
             partial.append(k)
     model.load_state_dict(take, strict=False)
-    return sorted(set(own) - set(take)) + [k + " (partly)" for k in partial]
+    return sorted(set(own) - set(take)) + [k + " (partly)" for k in partial] + [k + " (resized)" for k in resized]
 
 
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> SAM4DLite:

@@ -73,7 +73,7 @@ class ImageMemoryFuser(nn.Module):
 
     def forward(self, x: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:  # x (B, T, D)
         h, w = frame.image.s16.shape[-2:]
-        B, T, D = x.shape
+        B, _, D = x.shape
         y = x.transpose(1, 2).reshape(B, D, h, w)
         for blk in self.blocks:
             y = y + blk(y)

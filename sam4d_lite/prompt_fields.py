@@ -34,7 +34,7 @@ from typing import TYPE_CHECKING
 import torch
 
 from .geometry import project
-from .prompts import LABEL_NEG, LABEL_POS, ObjectPrompt
+from .prompts import LABEL_NEG, LABEL_POS, MODALITIES, ObjectPrompt
 from .sparse import pool_to_voxels
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -78,7 +78,13 @@ def _gauss(d2: torch.Tensor, sigma: float) -> torch.Tensor:
 
 
 def object_fields(prompt: ObjectPrompt | None, frame: "FrameFeatures", modalities) -> dict[str, torch.Tensor]:
-    """One object's fields per modality: (L_img, 3) over stride-4 cells, (N, 3) over points."""
+    """One object's fields per modality: (L_img, 4) over stride-4 cells, (N, 4) over points."""
+    return {m: f[0] for m, f in prompt_fields([prompt], frame, modalities).items()}
+
+
+def _sparse_fields(prompt: ObjectPrompt | None, frame: "FrameFeatures", modalities) -> dict[str, torch.Tensor]:
+    """One object's click and box channels (a few prompts each, one at a time); the mask channel
+    is left at 0 for ``_add_mask_fields``, which does every object's mask at once."""
     has_img, has_pts = "img" in modalities, "pts" in modalities
     dev = frame.points.device
     out = {}
@@ -114,8 +120,6 @@ def object_fields(prompt: ObjectPrompt | None, frame: "FrameFeatures", modalitie
                         if float(z[0]) > 0.1:
                             g = _gauss(((grid - uv.float()) ** 2).sum(1), SIGMA_PX)
                             out["img"][:, ch] = torch.maximum(out["img"][:, ch], g)
-        if mp.mask is not None:
-            _mask_fields(out, m, mp.mask.to(dev).float(), frame, has_img, has_pts, cross)
         if mp.box is not None:
             box = mp.box.to(dev).float()
             lo, hi = box.min(0).values, box.max(0).values
@@ -137,29 +141,36 @@ def object_fields(prompt: ObjectPrompt | None, frame: "FrameFeatures", modalitie
     return out
 
 
-def _mask_fields(out: dict, m: str, mask: torch.Tensor, frame: "FrameFeatures", has_img: bool, has_pts: bool,
-                 cross: bool) -> None:
-    """A mask prompt of modality m into the MASK channel of every modality present (in place)."""
+def _add_mask_fields(out: dict[str, torch.Tensor], rows: list[int], m: str, masks: torch.Tensor,
+                     frame: "FrameFeatures") -> None:
+    """The mask prompts ``masks`` (k, ...) of modality m of objects ``rows`` into the MASK channel of
+    every modality in ``out`` ({modality: (B, L, 4)}), in place."""
+    has_img, has_pts = "img" in out, "pts" in out
+    cross = has_img and has_pts and frame.camera is not None
+    if m == "img" and not has_img:
+        return  # an image mask reaches the LiDAR only through the image
     if has_img:
         h4, w4 = frame.image.s4.shape[-2:]
     if m == "img":
-        if mask.shape != (h4, w4):  # any resolution (model image, camera, stride 4) -> stride-4 cells
-            mode = "area" if mask.shape[0] > h4 else "bilinear"
-            mask = torch.nn.functional.interpolate(mask[None, None], size=(h4, w4), mode=mode)[0, 0]
+        if masks.shape[-2:] != (h4, w4):  # any resolution (model image, camera, stride 4) -> stride-4 cells
+            mode = "area" if masks.shape[-2] > h4 else "bilinear"
+            masks = torch.nn.functional.interpolate(masks[:, None], size=(h4, w4), mode=mode)[:, 0]
+        cells = masks.reshape(len(rows), -1)
         if has_img:
-            out["img"][:, MASK] = torch.maximum(out["img"][:, MASK], mask.reshape(-1))
+            out["img"][rows, :, MASK] = torch.maximum(out["img"][rows, :, MASK], cells)
         if cross:
             cell, ok = point_cells(frame)
-            f = torch.zeros(frame.num_points, device=mask.device)
-            f[ok] = mask.reshape(-1)[cell[ok]]
-            out["pts"][:, MASK] = torch.maximum(out["pts"][:, MASK], f)
+            f = torch.zeros(len(rows), frame.num_points, device=masks.device)
+            f[:, ok] = cells[:, cell[ok]]
+            out["pts"][rows, :, MASK] = torch.maximum(out["pts"][rows, :, MASK], f)
     else:
         if has_pts:
-            out["pts"][:, MASK] = torch.maximum(out["pts"][:, MASK], mask)
+            out["pts"][rows, :, MASK] = torch.maximum(out["pts"][rows, :, MASK], masks)
         if cross:
             cell, ok = point_cells(frame)
-            cells = torch.zeros(h4 * w4, device=mask.device).scatter_reduce(0, cell[ok], mask[ok], "amax")
-            out["img"][:, MASK] = torch.maximum(out["img"][:, MASK], cells)
+            idx = cell[ok].expand(len(rows), -1)
+            cells = torch.zeros(len(rows), h4 * w4, device=masks.device).scatter_reduce(1, idx, masks[:, ok], "amax")
+            out["img"][rows, :, MASK] = torch.maximum(out["img"][rows, :, MASK], cells)
 
 
 def point_cells(frame: "FrameFeatures") -> tuple[torch.Tensor, torch.Tensor]:
@@ -176,9 +187,23 @@ def point_cells(frame: "FrameFeatures") -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def prompt_fields(prompts: list[ObjectPrompt | None], frame: "FrameFeatures", modalities) -> dict[str, torch.Tensor]:
-    """Fields of B objects: ``{"img": (B, L_img, 3), "pts": (B, N, 3)}`` for the modalities present."""
-    per = [object_fields(p, frame, modalities) for p in prompts]
-    return {m: torch.stack([f[m] for f in per]) for m in modalities}
+    """Fields of B objects: ``{"img": (B, L_img, 4), "pts": (B, N, 4)}`` for the modalities present.
+
+    Clicks and boxes object by object; masks (on a tracked frame every object's carry) in one
+    batch per modality and resolution."""
+    per = [_sparse_fields(p, frame, modalities) for p in prompts]
+    out = {m: torch.stack([f[m] for f in per]) for m in modalities}
+    dev = frame.points.device
+    for m in MODALITIES:
+        groups: dict[tuple, list[int]] = {}
+        for b, p in enumerate(prompts):
+            mp = p.by_modality.get(m) if p is not None else None
+            if mp is not None and mp.mask is not None:
+                groups.setdefault(tuple(mp.mask.shape), []).append(b)
+        for rows in groups.values():
+            masks = torch.stack([prompts[b].by_modality[m].mask for b in rows]).to(dev).float()
+            _add_mask_fields(out, rows, m, masks, frame)
+    return out
 
 
 def pool_fields_to_tokens(fields: dict[str, torch.Tensor], frame: "FrameFeatures") -> dict[str, torch.Tensor]:

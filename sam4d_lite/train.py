@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import os
 import sys
 import time
@@ -491,7 +490,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     if init_state is not None:
         fresh = load_matching(model, init_state["model"])
         if fresh and rank == 0:
-            print(f"--init {init}: {len(fresh)} tensors not in the checkpoint (or reshaped) start fresh: "
+            print(f"--init {init}: {len(fresh)} tensors not in the checkpoint start fresh, or are adapted: "
                   f"{', '.join(fresh[:6])}{' ...' if len(fresh) > 6 else ''}")
     if world > 1:  # every rank starts from rank 0's weights
         for p in model.parameters():

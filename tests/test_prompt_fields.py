@@ -1,6 +1,5 @@
 """Prompt fields (prompt_fields.py): each prompt kind lands where its geometry says, in both modalities."""
 
-import numpy as np
 import pytest
 import torch
 
@@ -74,3 +73,31 @@ def test_click_gaussian_peaks_at_the_click(frame):
     peak = int(torch.argmax(f["img"][:, 0]))
     assert abs(peak // w4 - h4 / 2) <= 1 and abs(peak % w4 - w4 / 2) <= 1
     assert not f["img"][:, 1:].any()
+
+
+def test_a_batch_of_objects_gets_the_fields_each_object_gets_alone(frame):
+    """prompt_fields batches every object's mask prompts (per modality and resolution): the same
+    fields as each object alone, whatever mix of prompt kinds and mask resolutions the batch holds."""
+    from sam4d_lite.prompt_fields import prompt_fields
+
+    frame, model = frame
+    h4, w4 = frame.image.s4.shape[-2:]
+    S = frame.camera.image_size
+    g = torch.Generator().manual_seed(0)
+    prompts = [
+        ObjectPrompt({"img": ModalityPrompt(mask=torch.rand(h4, w4, generator=g)),
+                      "pts": ModalityPrompt(mask=torch.rand(frame.num_points, generator=g))}),
+        None,
+        ObjectPrompt({"img": ModalityPrompt(points=torch.tensor([[S / 3, S / 2]]), labels=torch.tensor([1]))}),
+        ObjectPrompt({"img": ModalityPrompt(mask=(torch.rand(S, S, generator=g) > 0.7).float())}),  # model side
+        ObjectPrompt({"pts": ModalityPrompt(mask=torch.rand(frame.num_points, generator=g),
+                                            points=frame.points[:1], labels=torch.tensor([0]))}),
+        ObjectPrompt({"img": ModalityPrompt(mask=torch.rand(h4, w4, generator=g),
+                                            box=torch.tensor([[2.0, 3.0], [S / 2, S / 2]]))}),
+    ]
+    batch = prompt_fields(prompts, frame, model.modalities)
+    for b, p in enumerate(prompts):
+        alone = object_fields(p, frame, model.modalities)
+        for m in model.modalities:
+            torch.testing.assert_close(batch[m][b], alone[m], msg=f"object {b}, {m}")
+    assert batch["img"][0, :, MASK].max() > 0 and batch["pts"][3, :, MASK].max() > 0  # masks crossed over

@@ -166,6 +166,28 @@ def test_half_checkpoint_and_variant_init_from_the_full_model(tmp_path):
     assert torch.equal(g[:-1], old["mask_decoder.field_gain.img"]) and g[-1] == 6.0
 
 
+def test_init_at_another_image_side_resizes_the_position_embedding():
+    """``--init`` a model trained at one side into a model at another: the position embedding grid
+    is resized the way the image encoder resizes it when run at another side, so the new model's
+    encoder reproduces the old one's features at that side; nothing else is left fresh."""
+    from dataclasses import replace
+
+    from sam4d_lite.checkpoint import load_matching
+    from sam4d_lite.model import SAM4DLite
+
+    torch.manual_seed(0)
+    small = SAM4DLite(T.tiny_config()).eval()
+    side = small.config.image_size + 32
+    big = SAM4DLite(replace(T.tiny_config(), image_size=side)).eval()
+    assert big.image_encoder.pos_embed.shape != small.image_encoder.pos_embed.shape
+    assert load_matching(big, small.state_dict()) == ["image_encoder.pos_embed (resized)"]
+    x = torch.rand(1, 3, side, side)
+    with torch.no_grad():
+        a, b = small.image_encoder(x), big.image_encoder(x)  # the small one resizes at run time
+    for name in ("s16", "s8", "s4"):
+        torch.testing.assert_close(getattr(b, name), getattr(a, name), msg=name)
+
+
 def test_drop_carry_empties_one_modality_of_two():
     import numpy as np
     import torch
