@@ -699,7 +699,7 @@ READING = """\
 Where this lite model and the paper agree and differ is listed above, claim by claim, from the
 numbers of this run. What to keep in mind when reading them:
 
-- The lite model is trained from scratch in well under an hour of 2-core CPU, where SAM4D starts
+- The lite model is trained from scratch in under an hour of 2-core CPU, where SAM4D starts
   from SAM2's pretrained weights. To make that possible sam4d-lite adds two things the paper does
   not have, both switchable: prompt fields (clicks, boxes and masks rasterised into both modalities,
   `prompt_fields.py`) and the mask carry (the previous frame's masks, moved by the ego-motion, as

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 
 import torch
 import torch.nn.functional as F
+import torch.utils.checkpoint
 from torch import nn
 
 from .prompt_encoder import LayerNorm2d
@@ -215,6 +216,10 @@ class MaskDecoder(nn.Module):
         self.field_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor([3.0, -3.0, 1.0, 6.0])) for m in self.modalities})
         self.proto_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor(4.0)) for m in self.modalities})
         self.score_head = nn.ModuleDict({m: MLP(d_model, d_model, 1) for m in self.modalities})
+        # Training: ``mask_logits`` keeps nothing for the backward pass and runs again during it
+        # (activation checkpointing). Its per-point tensors are the decoder's largest: B objects x
+        # N points x D/8 for every decoder pass of a clip (see ``TrainConfig.recompute_heads``).
+        self.recompute_heads = False
 
     def field_priors(self, m: str, emb: torch.Tensor, fields: torch.Tensor) -> torch.Tensor:
         """(B, L) logit priors from the prompt fields: gains on the fields plus the gained cosine
@@ -223,11 +228,25 @@ class MaskDecoder(nn.Module):
         w = fields[..., 0] + 0.5 * fields[..., 2] + fields[..., 3]  # (B, L): positive clicks, boxes, masks
         has = w.sum(1) > 1e-3
         centred = emb - emb.mean(1, keepdim=True)
-        unit = centred / centred.norm(dim=-1, keepdim=True).clamp(min=1e-6)
-        proto = (w[..., None] * unit).sum(1) / w.sum(1, keepdim=True).clamp(min=1e-6)
+        # The unit vectors centred / |centred| enter only through sums over L and dot products, so
+        # they are never formed: over 12 objects x 55k points each (B, L, D/8) tensor kept for the
+        # backward pass is 21 MB, and a training step decodes ~6 times.
+        inv = 1.0 / centred.norm(dim=-1).clamp(min=1e-6)  # (B, L)
+        proto = torch.einsum("bl,bld->bd", w * inv, centred) / w.sum(1, keepdim=True).clamp(min=1e-6)
         proto = proto / proto.norm(dim=-1, keepdim=True).clamp(min=1e-6)
-        sim = (unit @ proto[..., None])[..., 0]  # (B, L) in [-1, 1]
+        sim = torch.einsum("bld,bd->bl", centred, proto) * inv  # (B, L) in [-1, 1]
         return prior + self.proto_gain[m] * sim * has[:, None].float()
+
+    def mask_logits(self, m: str, tokens: torch.Tensor, mask_tok: torch.Tensor, frame: "FrameFeatures", sel: slice,
+                    fields: torch.Tensor | None) -> torch.Tensor:
+        """(B, K, L) logits of modality m: its tokens upscaled to every pixel / point, dotted with
+        each mask token's hypernetwork output, plus the prompt-field priors."""
+        emb = self.upscale[m](tokens, frame, fields)  # (B, L, D/8)
+        hyper = torch.stack([h(mask_tok[:, i]) for i, h in enumerate(self.hyper[m])], dim=1)
+        logits = (hyper @ emb.transpose(1, 2))[:, sel] + self.mask_bias[m]
+        if fields is not None:
+            logits = logits + self.field_priors(m, emb, fields)[:, None]
+        return logits
 
     def forward(self, tokens: dict[str, torch.Tensor], pos: dict[str, torch.Tensor],
                 dense: dict[str, torch.Tensor], sparse: torch.Tensor, frame: "FrameFeatures",
@@ -246,11 +265,12 @@ class MaskDecoder(nn.Module):
         sel = slice(1, None) if multimask else slice(0, 1)
         masks, ious, scores = {}, {}, {}
         for m, part in zip(mods, feat.split(lengths, dim=1)):
-            emb = self.upscale[m](part, frame, None if fields is None else fields[m])  # (B, L, D/8)
-            hyper = torch.stack([h(mask_tok[:, i]) for i, h in enumerate(self.hyper[m])], dim=1)
-            logits = (hyper @ emb.transpose(1, 2))[:, sel] + self.mask_bias[m]
-            if fields is not None:
-                logits = logits + self.field_priors(m, emb, fields[m])[:, None]
+            f = None if fields is None else fields[m]
+            if self.recompute_heads and torch.is_grad_enabled():
+                logits = torch.utils.checkpoint.checkpoint(self.mask_logits, m, part, mask_tok, frame, sel, f,
+                                                           use_reentrant=False)
+            else:
+                logits = self.mask_logits(m, part, mask_tok, frame, sel, f)
             masks[m] = self.upscale[m].shape_masks(logits, frame)
             ious[m] = self.iou_head[m](iou_tok)[:, sel]
             scores[m] = self.score_head[m](tok[:, self.modalities.index(m)]).squeeze(-1)

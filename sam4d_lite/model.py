@@ -48,10 +48,11 @@ GUIDED_SUPPORT = 1e-3
 # 0.5 for the reason of MASK_CELL_COVER: upsampling a coarse mask thins small shapes. On val (semi,
 # 6 sequences) 0.4 against 0.5: first-frame mask 57.6 -> 59.0, box 53.5 -> 55.3, 1 click 48.8 -> 49.0.
 GUIDED_THRESHOLD = 0.4
-# The lite config's test side over its trained side (SAM4DConfig.test_image_size). The shipped model
-# (trained at 256) on val, semi-supervised image / LiDAR mIoU, first-frame mask, box and 1 click summed
-# over both modalities: 256 px 338.8, 288 px 342.2, 320 px 362.3, 352 px 363.8, 384 px 362.8; 320
-# costs 1.56x the pixels of 256 where 352 costs 1.89x.
+# The lite config's test side over its trained side (SAM4DConfig.test_image_size). On val,
+# semi-supervised image / LiDAR mIoU, first-frame mask, box and 1 click summed over both modalities:
+# the shipped model (trained at 256) at 256 px 338.8, 288 px 342.2, 320 px 362.3, 352 px 363.8, 384 px
+# 362.8 (320 costs 1.56x the pixels of 256 where 352 costs 1.89x). 100 more steps at 320 from it
+# (not shipped, see README) at 320 px 351.2, 400 px 374.9, 448 px 369.6: the same ratio was best.
 TEST_SCALE = 1.25
 
 

@@ -399,6 +399,9 @@ class TrainConfig:
     visible_pixels: int = 16  # present on a frame: one stride-4 cell of the 256 model image
     visible_points: int = 5
     recompute_encoders: bool = False  # activation checkpointing of the encoders: less memory, more time
+    # The same for the decoder's per-pixel / per-point mask logits (MaskDecoder.recompute_heads). On
+    # 30 stage-2 steps (4-frame clips, 12 objects, heap cap on): peak 3403 -> 3008 MB, 172 -> 188 s.
+    recompute_heads: bool = True
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
 
@@ -487,6 +490,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     if state is None and tc.voxel_size:
         cfg = replace(cfg, voxel_size=tc.voxel_size)
     model = build_sam4d(cfg, variant=tc.variant).to(device)
+    model.mask_decoder.recompute_heads = tc.recompute_heads
     if init_state is not None:
         fresh = load_matching(model, init_state["model"])
         if fresh and rank == 0:
@@ -655,6 +659,12 @@ def plot_curves(csv_path: str | Path, png_path: str | Path) -> None:
         ax[1].plot(step[: len(smooth(col(k)))], smooth(col(k)), label=k)
     ax[1].set(title="training IoU (moving mean)", xlabel="step", ylim=(0, 1))
     ax[1].legend()
+    stage = [r.get("stage") for r in rows]
+    for i in range(1, len(rows)):  # a shipped log of several training stages: mark where each starts
+        if stage[i] != stage[i - 1]:
+            for a in ax:
+                a.axvline(step[i], color="grey", lw=0.8, ls="--")
+            ax[1].text(step[i], 0.03, f" stage {stage[i]}", color="grey", fontsize=8)
     fig.tight_layout()
     fig.savefig(png_path, dpi=100)
     plt.close(fig)
@@ -680,6 +690,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="probability that a tracked object's carried mask is emptied in one modality")
     p.add_argument("--recompute-encoders", action="store_true",
                    help="activation checkpointing of the encoders (peak memory down, time per step up)")
+    p.add_argument("--no-recompute-heads", dest="recompute_heads", action="store_false",
+                   help="keep the decoder's per-pixel / per-point activations (faster, ~0.4 GB more in stage 2)")
     p.add_argument("--export", action="store_true",
                    help="afterwards, ship OUT/last.pt into the package (sam4d_lite/checkpoints/) with its log and curves")
     for f in fields(TrainConfig):
@@ -693,7 +705,7 @@ def main(argv: list[str] | None = None) -> None:
     tc = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)
                         if f.type in ("int", "float", int, float) and f.name != "image_size"},
                      variant=a.variant, image_size=a.image_size, split=a.split, recompute_encoders=a.recompute_encoders,
-                     sim=SimConfig(carry_drop=a.carry_drop))
+                     recompute_heads=a.recompute_heads, sim=SimConfig(carry_drop=a.carry_drop))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)
