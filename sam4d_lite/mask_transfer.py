@@ -31,7 +31,9 @@ the decoder refines from there. How the predictor uses it (``predictor.py``):
 1. ``cross_rounds``: on a prompted frame, an object with no prompt in one modality is decoded
    again, each round with the user's prompt plus, as each modality's dense prompt, the other
    modality's mask of the round before moved across (a user's mask stays as given). The first
-   round gives the unprompted modality a shape, the second brings the prompted one the other's.
+   round gives the unprompted modality a shape and moves nothing the other way (that modality's
+   mask is still the decoder's guess from a prompt it never saw, which for an object the LiDAR
+   does not see is some other surface); from the second on, the prompted one gets the other's.
 2. ``cross_pickup``: on a propagated frame, a modality whose carry is empty (the object was
    judged absent there on the previous frame) while the other modality's carry holds the object
    gets that carry moved across: an object first seen by the LiDAR is picked up by the camera

@@ -36,13 +36,23 @@ from .prompts import ModalityPrompt, ObjectPrompt, check_modality
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "sam4d_lite.pt"
 # Decoder passes with the other modality's mask moved across (see SAM4DPredictor); at most, the
-# rounds stop when the moved masks repeat. More rounds help a prompt that stays in one modality. Val
-# (6 sequences, 36 objects, 320 px), one image click, image / LiDAR mIoU: 0 rounds 44.2 / 34.0,
-# 3 60.4 / 55.0, 8 64.7 / 56.7, 12 65.5 / 57.0, 24 66.6 / 57.6; on test (18 objects) 12 rounds took
-# that row from 50.9 / 47.8 to 67.5 / 54.8. But a prompt in one modality and then in the other on
-# the same frame (the semi-supervised box and click rows) refines the rounds' result, and there 12
-# rounds lost on test: box 70.0 / 72.7 -> 62.2 / 65.1, 1 click 69.1 / 70.7 -> 64.2 / 65.0 (and
-# Fig. 6 offline stopped holding). So 3 stays until the rounds wait for the frame's last prompt.
+# rounds stop when the moved masks repeat. Round 1 moves the prompted modality's mask into the
+# unprompted one only; from round 2 both move. (Moving both in round 1 carried the decoder's blind
+# guess in the unprompted modality into the prompted one: two val cars beyond the LiDAR's range,
+# prompted by one image click, tracked at 81 / 89 and 76 / 89 with no rounds went to 0 / 0; with
+# this rule they track again.) Image / LiDAR mIoU at 320 px, both moving in round 1 -> this rule,
+# 3 rounds; semi box, semi 1 click, one image click, one LiDAR click (image only):
+#   val (36 objects)  59.9 / 61.7, 51.3 / 55.4, 60.4 / 55.0, 66.1 -> 58.8 / 60.3, 55.8 / 60.8, 61.4 / 56.2, 67.4
+#   val seqs 6-7 (12) 58.3 / 61.3, 58.2 / 61.8, 57.2 / 48.9, 67.4 -> 58.0 / 61.2, 58.4 / 61.7, 61.1 / 52.5, 67.2
+#   dev (72)          52.0 / 63.1, 49.4 / 56.3, 52.8 / 47.7, 61.6 -> 52.6 / 62.7, 50.0 / 57.3, 53.6 / 47.5, 61.7
+#   test (18)         70.0 / 72.7, 69.1 / 70.7, 50.9 / 47.8, 71.0 -> 64.8 / 67.0, 64.4 / 65.0, 52.6 / 47.9, 70.3
+# (dev: 12 scenes of the default preset, seeds 6000-6011, in no split.)
+# The test semi rows fall on one sequence's two neighbouring cars whose own prompted masks are the
+# same either way: tracked alone (non_overlap=False) both are lost under either rule; tracked with
+# the others, the non-overlap contest kept them under the old rule and not under this one. More
+# rounds help the image click row (dev, 12 rounds: 57.1 / 48.8; test 64.2 / 51.3) but cost the
+# semi box row on dev (50.4 / 60.3: of the 26 objects that moved by 2 points or more, 24 lost;
+# val and test within 0.6), so 3 stays.
 CROSS_ROUNDS = 3
 CROSS_REFINE = ("img",)  # modalities re-decoded on tracked frames with the other's mask moved across
 
@@ -308,11 +318,11 @@ class SAM4DPredictor:
         # Cross-modal rounds for a fresh prompt in one modality only. A correction of a frame that
         # already has masks refines those (above) and keeps its other modality's mask: measured, the
         # rounds there replaced a good tracked mask by the moved one (Fig. 6 online fell 42 -> 33).
-        unprompted = any(prompt.by_modality.get(m) is None or prompt.by_modality[m].is_empty() for m in self.modalities)
+        unprompted = bool(self._unprompted(prompt))
         fresh = not (refine and frame_idx in obj.results)
         last = None
-        for _ in range(self.cross_rounds if unprompted and fresh else 0):
-            call = self._cross_prompt(prompt, out, frame)
+        for r in range(self.cross_rounds if unprompted and fresh else 0):
+            call = self._cross_prompt(prompt, out, frame, into=None if r else self._unprompted(prompt))
             if call is None or (last is not None and _same_masks(call, last)):
                 break  # nothing to move, or the same input again (a given mask moves the same each round)
             out, override = self._decode_prompted(frame, prompt, call, cond)
@@ -337,11 +347,16 @@ class SAM4DPredictor:
             out.object_score[m] = torch.full_like(out.object_score[m], 10.0)
         return out, override
 
-    def _cross_prompt(self, prompt: ObjectPrompt, out: TrackOutput, frame: FrameFeatures) -> ObjectPrompt | None:
-        """The user's prompt plus, as each modality's dense prompt, the other modality's mask in
-        ``out`` moved across (``mask_transfer.py``); a given mask stays. None if nothing moves."""
+    def _unprompted(self, prompt: ObjectPrompt) -> tuple[str, ...]:
+        return tuple(m for m in self.modalities if prompt.by_modality.get(m) is None or prompt.by_modality[m].is_empty())
+
+    def _cross_prompt(self, prompt: ObjectPrompt, out: TrackOutput, frame: FrameFeatures,
+                      into: tuple[str, ...] | None = None) -> ObjectPrompt | None:
+        """The user's prompt plus, as the dense prompt of each modality in ``into`` (all if None),
+        the other modality's mask in ``out`` moved across (``mask_transfer.py``); a given mask
+        stays. None if nothing moves."""
         call, moved = _copy_prompt(prompt), False
-        for m in self.modalities:
+        for m in self.modalities if into is None else into:
             src = other(m)
             if call.get(m).mask is not None or float(out.object_score[src][0]) <= 0:
                 continue

@@ -8,7 +8,7 @@ import torch
 from data_synth import SceneConfig, generate_sequence
 from sam4d_lite import mask_transfer as T
 from sam4d_lite.geometry import project
-from sam4d_lite.model import FrameInput, SAM4DLite
+from sam4d_lite.model import FrameInput, SAM4DLite, TrackOutput
 from sam4d_lite.predictor import SAM4DPredictor
 from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
 from sam4d_lite.train import tiny_config
@@ -236,3 +236,27 @@ def test_cross_refine_names_modalities():
         SAM4DPredictor(SAM4DLite(tiny_config()), cross_refine="img")
     with pytest.raises(ValueError, match="cross_refine"):
         SAM4DPredictor(SAM4DLite(tiny_config()), cross_refine=("rgb",))
+
+
+def test_the_first_cross_round_moves_the_prompted_modality_only(seq, frame):
+    """cross_rounds: the first round gives the unprompted modality the prompted one's mask moved
+    across, not the other way: the unprompted modality's first-pass mask is the decoder's guess
+    from a prompt it never saw (an object beyond the LiDAR's range still gets LiDAR points there),
+    and moving that guess back into the prompted modality can pull it off the object. From the
+    second round on both move."""
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    _, sel = _visible_object(seq, frame)
+    pts = torch.full((1, frame.num_points), -10.0)
+    pts[0, sel] = 10.0
+    img = torch.logit(T.lidar_to_image(torch.sigmoid(pts), frame).clamp(1e-4, 1 - 1e-4))
+    out = TrackOutput(masks={"img": img, "pts": pts}, all_masks={}, iou={}, best={},
+                      object_score={"img": torch.ones(1), "pts": torch.ones(1)}, obj_ptr={})
+    click = ObjectPrompt({"img": ModalityPrompt(points=torch.tensor([[1.0, 1.0]]), labels=torch.tensor([1]))})
+    first = pred._cross_prompt(click, out, frame, into=pred._unprompted(click))
+    assert first.by_modality["img"].mask is None and first.by_modality["pts"].mask is not None
+    later = pred._cross_prompt(click, out, frame)
+    assert later.by_modality["img"].mask is not None and later.by_modality["pts"].mask is not None
+    assert torch.equal(later.by_modality["img"].points, click.by_modality["img"].points)  # the user's prompt stays
+    # A source the object score calls absent moves nothing.
+    out.object_score["img"] = -torch.ones(1)
+    assert pred._cross_prompt(click, out, frame, into=("pts",)) is None
