@@ -2,7 +2,9 @@
 
 ``train``/``val``/``test`` use the default preset; ``test-nuscenes`` is a held-out set of the
 ``nuscenes-like`` preset for zero-shot generalisation, and ``train-nuscenes`` the same preset's
-fine-tuning set. Seed ranges do not overlap, so no street
+fine-tuning set; ``dev`` is a second tuning set of the default preset, 1.5x ``val``, for
+choices a 36-object val run cannot settle (an object that flips between tracked and lost moves
+a val mIoU by 2 points). Seed ranges do not overlap, so no street
 appears in two splits. Change nothing here without bumping ``SPLITS_VERSION``: published
 numbers refer to these lists.
 """
@@ -13,7 +15,7 @@ from dataclasses import dataclass
 
 from .config import SceneConfig
 
-SPLITS_VERSION = 2  # 2: added train-nuscenes (the existing lists are unchanged)
+SPLITS_VERSION = 3  # 2: added train-nuscenes; 3: added dev (the existing lists are unchanged)
 
 
 @dataclass(frozen=True)
@@ -38,6 +40,7 @@ SPLITS: dict[str, Split] = {
     "test-nuscenes": Split("test-nuscenes", tuple(range(4000, 4016)), preset="nuscenes-like"),
     # Fine-tuning data for the generalisation experiment (paper Table 3: zero-shot vs fine-tuned).
     "train-nuscenes": Split("train-nuscenes", tuple(range(5000, 5016)), preset="nuscenes-like"),
+    "dev": Split("dev", tuple(range(6000, 6012))),
 }
 
 
