@@ -348,6 +348,7 @@ class SAM4DPredictor:
         return out, override
 
     def _unprompted(self, prompt: ObjectPrompt) -> tuple[str, ...]:
+        """The modalities ``prompt`` gives nothing in (no click, box or mask)."""
         return tuple(m for m in self.modalities if prompt.by_modality.get(m) is None or prompt.by_modality[m].is_empty())
 
     def _cross_prompt(self, prompt: ObjectPrompt, out: TrackOutput, frame: FrameFeatures,
