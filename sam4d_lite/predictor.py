@@ -46,7 +46,7 @@ DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "sam4d_lite.pt"
 #   val seqs 6-7 (12) 58.3 / 61.3, 58.2 / 61.8, 57.2 / 48.9, 67.4 -> 58.0 / 61.2, 58.4 / 61.7, 61.1 / 52.5, 67.2
 #   dev (72)          52.0 / 63.1, 49.4 / 56.3, 52.8 / 47.7, 61.6 -> 52.6 / 62.7, 50.0 / 57.3, 53.6 / 47.5, 61.7
 #   test (18)         70.0 / 72.7, 69.1 / 70.7, 50.9 / 47.8, 71.0 -> 64.8 / 67.0, 64.4 / 65.0, 52.6 / 47.9, 70.3
-# (dev: the ``dev`` split of data_synth.splits; evaluate --split dev --max-sequences 12 --max-objects 6.)
+# (dev: the ``dev`` split of data_synth.splits; evaluate --split dev --frames 20 --max-sequences 12 --max-objects 6.)
 # The test semi rows fall on one sequence's two neighbouring cars whose own prompted masks are the
 # same either way: tracked alone (non_overlap=False) both are lost under either rule; tracked with
 # the others, the non-overlap contest kept them under the old rule and not under this one. More
