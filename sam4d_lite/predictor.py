@@ -318,11 +318,11 @@ class SAM4DPredictor:
         # Cross-modal rounds for a fresh prompt in one modality only. A correction of a frame that
         # already has masks refines those (above) and keeps its other modality's mask: measured, the
         # rounds there replaced a good tracked mask by the moved one (Fig. 6 online fell 42 -> 33).
-        unprompted = bool(self._unprompted(prompt))
+        unprompted = self._unprompted(prompt)
         fresh = not (refine and frame_idx in obj.results)
         last = None
         for r in range(self.cross_rounds if unprompted and fresh else 0):
-            call = self._cross_prompt(prompt, out, frame, into=None if r else self._unprompted(prompt))
+            call = self._cross_prompt(prompt, out, frame, into=None if r else unprompted)
             if call is None or (last is not None and _same_masks(call, last)):
                 break  # nothing to move, or the same input again (a given mask moves the same each round)
             out, override = self._decode_prompted(frame, prompt, call, cond)
