@@ -774,7 +774,7 @@ def build_predictor(checkpoint: str | None, variant: str, device: str, **predict
 
 def _predictor(args, checkpoint: str | None, variant: str):
     """``build_predictor`` with the command line's device, overlap and cross-modal transfer rules."""
-    return build_predictor(checkpoint, variant, args.device, non_overlap=not args.allow_overlap,
+    return build_predictor(checkpoint, variant, args.device, non_overlap="off" if args.allow_overlap else args.non_overlap,
                            cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
                            cross_refine=tuple(args.cross_refine), image_size=args.image_size)
 
@@ -825,6 +825,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--allow-overlap", action="store_true",
                    help="track each object as if alone (default: objects tracked together share no pixel or point)")
+    p.add_argument("--non-overlap", default="track", choices=["track", "output", "off"],
+                   help="where objects tracked together are kept apart: in what is tracked, carried and "
+                        "remembered (track, the default), only in the returned masks (output), nowhere (off)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,
                    help="decoder passes with the other modality's mask moved across on a frame prompted in one "
                         f"modality (default {CROSS_ROUNDS}; 0: the paper's predictor)")

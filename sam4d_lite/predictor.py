@@ -117,9 +117,16 @@ class SAM4DPredictor:
         memory rule, e.g. another ``select``; notebook 09 does).
       non_overlap: objects tracked together do not share a pixel or a point (SAM2's
         ``non_overlap_masks``, ``non_overlapping``): on a propagated frame only the object with
-        the highest logit keeps a cell or point. The constrained masks are what is stored, carried
-        and put in memory, so two neighbouring cars that start to merge are pulled apart on the next
-        frame. False: each object is tracked as if it were alone.
+        the highest logit keeps a cell or point. ``"track"`` (or True): the constrained masks are
+        what is stored, carried and put in memory, so two neighbouring cars that start to merge are
+        pulled apart on the next frame, and a cell lost once stays lost to the memory.
+        ``"output"``: only what the predictor returns is constrained; each object is tracked,
+        carried and remembered as if alone (SAM2's video predictor with ``non_overlap_masks``,
+        whose memory encoder sees the unconstrained masks by default). ``"off"`` (or False): no
+        constraint at all. Measured on the dev split (72 objects, semi-supervised, image / LiDAR
+        mIoU): "track" first-frame mask 59.1 / 74.2, "output" 47.9 / 60.6 (box 52.6 / 62.7 ->
+        40.9 / 48.5, 1 click 50.0 / 57.3 -> 42.1 / 46.1): objects left to drift onto each other
+        in what they carry and remember do, and the tracked contest is worth 11-14 points.
       cross_rounds: on a frame freshly prompted in one modality only (not a correction), up to this
         many more decoder passes, each with the other modality's mask moved across by the calibration
         as a dense prompt (``mask_transfer.py``; our addition, 0 is the paper's predictor; the sweep
@@ -142,13 +149,16 @@ class SAM4DPredictor:
     """
 
     def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
-                 non_overlap: bool = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
+                 non_overlap: bool | str = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
                  cross_refine: tuple[str, ...] = CROSS_REFINE, image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
         self.bank_cls = bank_cls
-        self.non_overlap = bool(non_overlap)
+        modes = {True: "track", False: "off", "track": "track", "output": "output", "off": "off"}
+        if not isinstance(non_overlap, (bool, str)) or non_overlap not in modes:
+            raise ValueError(f"non_overlap must be 'track', 'output', 'off' or a bool, got {non_overlap!r}")
+        self.non_overlap = modes[non_overlap]
         self.cross_rounds = int(cross_rounds) if both else 0
         self.cross_pickup = bool(cross_pickup) and both
         bad = [m for m in cross_refine if m not in ("img", "pts")]
@@ -395,6 +405,9 @@ class SAM4DPredictor:
             rows = [(r, res) for r, res in rows if res is not None and res.object_score[m] > 0]
             if rows:
                 lg = torch.stack([res.logits[m].float() for _, res in rows]).to(self.device)
+                if self.non_overlap == "output":  # the propagated objects, as "track" constrains them
+                    tracked = torch.tensor([not res.is_prompted for _, res in rows], device=self.device)
+                    lg = non_overlapping(lg, tracked)
                 if m == "img":  # all objects at once: the guided filter's image terms are shared
                     lg = self.model.upsample_image_logits(lg, frame)
                 full[[r for r, _ in rows]] = lg.cpu()
@@ -484,7 +497,7 @@ class SAM4DPredictor:
                 out = self.model.decode(frame, prompts, cond)
                 if self.cross_refine:
                     out = self._cross_refine(frame, out, cond)
-                if self.non_overlap:
+                if self.non_overlap == "track":
                     out.masks = {m: non_overlapping(lg, out.object_score[m] > 0) for m, lg in out.masks.items()}
                 entries = self.model.encode_memory(frame, out, is_prompted=False)
                 for b, (obj, entry) in enumerate(zip(todo, entries)):

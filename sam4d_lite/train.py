@@ -405,6 +405,21 @@ class TrainConfig:
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
 
+    def __post_init__(self) -> None:
+        checks = {
+            "steps": (self.steps >= 1, ">= 1"), "lr": (self.lr > 0, "> 0"),
+            "weight_decay": (self.weight_decay >= 0, ">= 0"), "grad_clip": (self.grad_clip > 0, "> 0"),
+            "pct_start": (0 < self.pct_start < 1, "in (0, 1)"), "clip_len": (self.clip_len >= 1, ">= 1"),
+            "curriculum": (0 <= self.curriculum <= 1, "in [0, 1]"), "max_objects": (self.max_objects >= 1, ">= 1"),
+            "ckpt_every": (self.ckpt_every >= 1, ">= 1"), "log_every": (self.log_every >= 1, ">= 1"),
+            "num_sequences": (self.num_sequences >= 1, ">= 1"),
+            "frames_per_sequence": (self.frames_per_sequence >= 1, ">= 1"),
+            "voxel_size": (self.voxel_size >= 0, ">= 0 (0: the model config's)"),
+        }
+        for name, (ok, want) in checks.items():
+            if not ok:
+                raise ValueError(f"TrainConfig.{name} (--{name.replace('_', '-')}) must be {want}, got {getattr(self, name)!r}")
+
 
 def curriculum_length(step: int, tc: TrainConfig) -> int:
     """Clip length at a step: from 2 frames up to ``clip_len`` over the first ``curriculum``
@@ -416,6 +431,16 @@ def curriculum_length(step: int, tc: TrainConfig) -> int:
         return tc.clip_len
     frac = min(1.0, step / (tc.curriculum * tc.steps))
     return int(round(2 + (tc.clip_len - 2) * frac))
+
+
+def one_cycle(opt: torch.optim.Optimizer, tc: TrainConfig) -> torch.optim.lr_scheduler.OneCycleLR:
+    """Table A1's schedule: OneCycleLR, cosine, from lr / 10 up to lr over ``pct_start`` of the steps,
+    then down to lr / 1000. torch ends the warm-up at step ``pct_start * steps - 1``, which must be
+    past step 0 (at 0 it divides by zero, below it runs backwards), so a run of a few steps (a smoke
+    run, ``--steps 10 --pct-start 0.1``) warms up over 1.5 steps instead; longer runs are unchanged."""
+    pct = max(tc.pct_start, min(0.9, 1.5 / tc.steps))
+    return torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=tc.steps, pct_start=pct,
+                                               anneal_strategy="cos", div_factor=10.0, final_div_factor=100.0)
 
 
 def _dist_info() -> tuple[int, int]:
@@ -500,8 +525,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         for p in model.parameters():
             dist.broadcast(p.data, src=0)
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=tc.steps, pct_start=tc.pct_start,
-                                                anneal_strategy="cos", div_factor=10.0, final_div_factor=100.0)
+    sched = one_cycle(opt, tc)
     start, train_seconds = 0, 0.0
     if state is not None:
         model.load_state_dict(state["model"])

@@ -245,8 +245,10 @@ def test_non_overlapping_matches_a_plain_loop():
     torch.testing.assert_close(non_overlapping(logits, torch.tensor([True, False, False, False])), logits)
 
 
-@pytest.mark.parametrize("non_overlap", [True, False])
+@pytest.mark.parametrize("non_overlap", [True, "output", False])
 def test_objects_tracked_together_share_no_point(seq, non_overlap):
+    """``True`` ("track"): what is stored (carried, remembered) and returned shares nothing;
+    ``"output"``: only what is returned; ``False``: both overlap (the untrained model's masks do)."""
     torch.manual_seed(0)
     pred = SAM4DPredictor(SAM4DLite(tiny_config()), non_overlap=non_overlap)
     state = pred.init_state(seq)
@@ -255,21 +257,19 @@ def test_objects_tracked_together_share_no_point(seq, non_overlap):
     for oid in ids[np.argsort(-counts)][:3]:
         v, u = np.argwhere(inst == oid)[0]
         pred.add_new_points_or_box(state, 0, int(oid), points=[[float(u), float(v)]], labels=[1])
-    shared = 0
+    shared_out = shared_stored = 0
     for t, obj_ids, out in pred.propagate_in_video(state):
         if t == 0:
             continue
-        for m, lg in out.items():
-            if m == "pts":
-                shared += int(((lg > 0).sum(0) > 1).sum())
-            else:  # image logits are upsampled from stride 4: compare the stored stride-4 cells
-                cells = torch.stack([state.objects[o].results[t].logits[m].float() for o in obj_ids])
-                scores = torch.tensor([state.objects[o].results[t].object_score[m] for o in obj_ids])
-                shared += int(((cells[scores > 0] > 0).sum(0) > 1).sum())
-    if non_overlap:
-        assert shared == 0
-    else:
-        assert shared > 0, "the untrained model's masks overlap, else this test would be vacuous"
+        shared_out += int(((out["pts"] > 0).sum(0) > 1).sum())
+        for m in out:  # the stored stride-4 cells and per-point logits of the objects judged present
+            cells = torch.stack([state.objects[o].results[t].logits[m].float() for o in obj_ids])
+            scores = torch.tensor([state.objects[o].results[t].object_score[m] for o in obj_ids])
+            shared_stored += int(((cells[scores > 0] > 0).sum(0) > 1).sum())
+    assert (shared_out == 0) == (non_overlap is not False)
+    assert (shared_stored == 0) == (non_overlap is True), "the untrained model's masks overlap, else this is vacuous"
+    with pytest.raises(ValueError, match="non_overlap"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), non_overlap="sometimes")
 
 
 def test_the_predictor_runs_the_model_at_its_test_resolution(seq):

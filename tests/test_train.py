@@ -301,3 +301,40 @@ def test_capped_heap_gives_freed_large_blocks_back():
                                      check=True).stdout) for mode in ("default", "capped")}
     assert kept["default"] > 16 << 20, "glibc's default keeps a freed 24 MiB block once its size was seen"
     assert kept["capped"] < 4 << 20, kept
+
+
+@pytest.mark.parametrize("field,value", [("steps", 0), ("lr", 0.0), ("pct_start", 1.0), ("clip_len", 0),
+                                         ("curriculum", 1.5), ("max_objects", 0), ("grad_clip", -1.0)])
+def test_train_config_names_a_bad_value(field, value):
+    with pytest.raises(ValueError, match=f"TrainConfig.{field} "):
+        T.TrainConfig(**{field: value})
+
+
+def _lrs(tc):
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=tc.lr)
+    sched = T.one_cycle(opt, tc)
+    lrs = []
+    for _ in range(tc.steps):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    return lrs
+
+
+def test_one_cycle_is_table_a1s_schedule_and_survives_a_few_steps():
+    # A long run is torch's OneCycleLR as asked (the shipped recipe's stage 2).
+    tc = T.TrainConfig(steps=220, pct_start=0.1, lr=2e-3)
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=tc.lr)
+    ref = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=tc.lr, total_steps=220, pct_start=0.1,
+                                              anneal_strategy="cos", div_factor=10.0, final_div_factor=100.0)
+    want = []
+    for _ in range(220):
+        want.append(opt.param_groups[0]["lr"])
+        opt.step()
+        ref.step()
+    assert _lrs(tc) == pytest.approx(want)
+    # 10 steps at pct_start 0.1 end torch's warm-up at step 0 (a division by zero there): warm up over
+    # 1.5 steps instead, from lr / 10 to about lr, then down.
+    lrs = _lrs(T.TrainConfig(steps=10, pct_start=0.1, lr=1e-3))
+    assert lrs[0] == pytest.approx(1e-4) and max(lrs) > 0.8e-3 and all(np.isfinite(lrs))
+    assert lrs[1:] == sorted(lrs[1:], reverse=True)
