@@ -22,6 +22,8 @@ import time
 import numpy as np
 import torch
 
+from sam4d_lite.utils import machine_info
+
 
 def main():
     p = argparse.ArgumentParser()
@@ -77,6 +79,7 @@ def main():
                                     "fusion_gain_iou_kept")}
     summary["load_average_1min"] = round(os.getloadavg()[0], 2)
     summary["threads"] = a.threads
+    summary["machine"] = machine_info()
     print(json.dumps({"benchmark": "engine", "summary": summary, "runs": rows}, indent=1))
 
 

@@ -15,6 +15,8 @@ import time
 import numpy as np
 import torch
 
+from sam4d_lite.utils import machine_info
+
 
 def propagate_times(predictor, seq, obj_ids_clicks):
     state = predictor.init_state(seq)
@@ -105,6 +107,7 @@ def main():
         "ms_per_frame_near_frame_200": round(near200, 1),
         "long_sequence_frames": a.frames,
         "sparse_vs_dense": sparse_vs_dense(short.frames[0].points),
+        "machine": machine_info(),
     }
     print(json.dumps(res, indent=2))
 

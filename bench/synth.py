@@ -21,6 +21,7 @@ import open3d as o3d
 from data_synth import CAMERA_NAMES, SceneConfig
 from data_synth.generate import SceneBuilder
 from data_synth.meshes import Mesh, concat
+from sam4d_lite.utils import machine_info
 
 
 def bare_cast_seconds(builder: SceneBuilder, frame_indices) -> float:
@@ -70,8 +71,8 @@ def main() -> None:
     out = {
         "front_lidar": bench(("FRONT",), args.frames, args.seed),
         "five_cameras_lidar": bench(CAMERA_NAMES, args.frames, args.seed),
-        "cpu_count": os.cpu_count(),
         "load_average_1min": [round(load0, 2), round(os.getloadavg()[0], 2)],
+        "machine": machine_info(),
     }
     print(json.dumps(out, indent=1))
 

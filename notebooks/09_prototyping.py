@@ -84,6 +84,13 @@ class PromptedOnlyBank(MemoryBank):
         return [e for e in super().select(frame_idx, reverse) if e.is_prompted]
 
 
+class EmptyBank(MemoryBank):
+    """No memory at all: what the memory attention adds is the difference to the default."""
+
+    def select(self, frame_idx, reverse=False):
+        return []
+
+
 # %% Plugging it in. The predictor takes the bank class as an argument (`bank_cls`); everything
 # else - prompts, propagation, memory attention - is unchanged. `keep` is raised so that the
 # strided rule's older frames are still stored.
@@ -102,6 +109,7 @@ for name, p in (
     ("default (N most recent)", predictor),
     ("strided x2", with_bank(StridedMemoryBank, predictor)),
     ("prompted only", with_bank(PromptedOnlyBank, predictor)),
+    ("no memory", with_bank(EmptyBank, predictor)),
 ):
     t0 = time.perf_counter()
     row = run_semi(p, seqs, "FRONT", kinds=("mask",), progress=False)[0]
@@ -115,6 +123,16 @@ rr.log(
 )
 if not trained:
     print("(untrained model: the numbers are chance level; run it with the trained checkpoint)")
+
+# %% Read the last row first. With the shipped weights, an empty memory tracks as well as the
+# default (dev split, 72 objects, first-frame mask: 59.4 / 74.8 image / LiDAR mIoU without memory,
+# 59.1 / 74.2 with it): the model tracks by the mask carry (`mask_carry.py`, the previous frame's
+# masks as this frame's dense prompt), and its memory attention, trained where the carry already
+# answers every frame, learned almost nothing (with the carry switched off it tracks nothing at
+# all). So on these weights a selection rule can only move the figures a little: to study memory
+# rules, first train a model that needs its memory, e.g. `python -m sam4d_lite.train ... --carry-none
+# 0.5`, which withholds half the carries in training (a 100-step fine-tune of the shipped weights
+# with it: still 0.6 / 0.0 with the carry off - the memory path needs a longer run than that).
 
 # %% A new LiDAR encoder. Any module whose `forward(points)` returns `LidarFeatures` (strides 16, 8
 # and 4 on the voxel pyramid of the config's voxel size, per-point features) fits. First check

@@ -213,6 +213,12 @@ class SimConfig:
     # an empty carry there; in short training clips that almost never happens, and without this the
     # decoder learns "empty carry -> absent" and never picks such an object up.
     carry_drop: float = 0.2
+    # On a tracked frame, each object's carry is withheld altogether (no dense prompt in either
+    # modality) with this probability: that frame is tracked from memory alone, as SAM2 tracks every
+    # frame. Without it the carry answers every tracked frame and the memory attention learns
+    # nothing (measured on the shipped weights: dev semi mask 59.1 / 74.2 with the memory bank,
+    # 59.4 / 74.8 with an empty one).
+    carry_none: float = 0.0
 
 
 CATEGORY_MODALITIES = {"both": ("img", "pts"), "img": ("img",), "pts": ("pts",)}
@@ -284,9 +290,13 @@ def corrective_prompt(model: SAM4DLite, out: TrackOutput, clip_frame, o: int, pr
     return prompt
 
 
-def drop_carry(prompts: list[ObjectPrompt | None], rng: np.random.Generator, p: float) -> list[ObjectPrompt | None]:
+def drop_carry(prompts: list[ObjectPrompt | None], rng: np.random.Generator, p: float,
+               p_none: float = 0.0) -> list[ObjectPrompt | None]:
     """``SimConfig.carry_drop``: each carried prompt with two modalities has, with probability p,
-    one modality's mask replaced by an empty one (what an object absent there carries)."""
+    one modality's mask replaced by an empty one (what an object absent there carries).
+    ``SimConfig.carry_none``: with probability p_none a carried prompt is withheld (None)."""
+    if p_none > 0:
+        prompts = [None if rng.random() < p_none else pr for pr in prompts]
     if p <= 0:
         return prompts
     out = []
@@ -351,7 +361,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
             for b, e in zip(banks, entries):
                 b.add(e)
             continue
-        carried = drop_carry(model.carry_prompts(*prev, feats), rng, sim.carry_drop)
+        carried = drop_carry(model.carry_prompts(*prev, feats), rng, sim.carry_drop, sim.carry_none)
         if t == second:
             out = model.track_step(feats, carried, memories)
             add(*step_loss(model, out, cf, feats, w))
@@ -712,6 +722,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-rerun", action="store_true")
     p.add_argument("--carry-drop", type=float, default=SimConfig.carry_drop,
                    help="probability that a tracked object's carried mask is emptied in one modality")
+    p.add_argument("--carry-none", type=float, default=SimConfig.carry_none,
+                   help="probability that a tracked object gets no carried mask at all (tracked from memory alone)")
     p.add_argument("--recompute-encoders", action="store_true",
                    help="activation checkpointing of the encoders (peak memory down, time per step up)")
     p.add_argument("--no-recompute-heads", dest="recompute_heads", action="store_false",
@@ -729,7 +741,7 @@ def main(argv: list[str] | None = None) -> None:
     tc = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)
                         if f.type in ("int", "float", int, float) and f.name != "image_size"},
                      variant=a.variant, image_size=a.image_size, split=a.split, recompute_encoders=a.recompute_encoders,
-                     recompute_heads=a.recompute_heads, sim=SimConfig(carry_drop=a.carry_drop))
+                     recompute_heads=a.recompute_heads, sim=SimConfig(carry_drop=a.carry_drop, carry_none=a.carry_none))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)

@@ -1,4 +1,5 @@
-"""bench/decoder_diagnostics.py on one sequence: its numbers obey their definitions."""
+"""bench/decoder_diagnostics.py on one sequence: its numbers obey their definitions; the machine the
+benchmarks record."""
 
 import importlib.util
 from pathlib import Path
@@ -18,3 +19,15 @@ def test_decoder_diagnostics_by_definition(capsys):
     assert r["lidar_iou_per_pass"][0] == 1.0  # pass 0 is the truth itself (per point: no resampling)
     assert 0 < r["image_iou_per_pass"][0] < 1  # the truth at stride 4, upsampled
     assert '"stride4_ceiling"' in capsys.readouterr().out
+
+
+def test_machine_info_says_what_a_timing_ran_on():
+    import json
+    import os
+
+    from sam4d_lite.utils import machine_info
+
+    info = machine_info()
+    assert info["cpu_count"] == os.cpu_count() and info["cpu"] and info["torch"].startswith("2.")
+    assert info["torch_threads"] >= 1
+    json.dumps(info)  # goes into the benchmarks' JSON as is

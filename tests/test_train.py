@@ -205,6 +205,11 @@ def test_drop_carry_empties_one_modality_of_two():
     assert dropped[-1].by_modality["pts"].mask.all()  # one modality: nothing to drop
     assert prompts[0].by_modality["img"].mask.all()  # the inputs are left alone
     assert drop_carry(prompts, np.random.default_rng(0), 0.0) is prompts
+    # carry_none withholds whole carries, about p_none of them, and only those
+    kept = drop_carry(prompts * 10, np.random.default_rng(1), 0.0, p_none=0.3)
+    assert 0.2 < sum(pr is None for pr in kept) / len(kept) < 0.4
+    assert all(pr is None or pr is q for pr, q in zip(kept, prompts * 10))
+    assert drop_carry(prompts, np.random.default_rng(0), 0.0, p_none=1.0) == [None] * len(prompts)
 
 
 def _pts_step(present: bool, logits: torch.Tensor, gt: torch.Tensor, iou_pred: torch.Tensor):
