@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from .metrics import StreamScores, iou
-from .predictor import CROSS_REFINE, CROSS_ROUNDS
+from .predictor import CARRY_BLEND, CROSS_REFINE, CROSS_ROUNDS
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
 THING_CLASS_NAMES = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
@@ -713,6 +713,9 @@ numbers of this run. What to keep in mind when reading them:
   --cross-rounds 0 --no-cross-pickup --cross-refine` gives the decoder alone. And the image masks
   reach the camera's resolution by a guided filter along the image's edges instead of bilinearly
   (`guided_upsampling.py`; `SAM4DConfig(guided_radius=0)` for SAM2's bilinear upsampling).
+  A tracked frame's image logits are 0.7 of the decoder's and 0.3 of the carried mask's
+  (`SAM4DPredictor(carry_blend=...)`, `evaluate --carry-blend` with no value for the decoder's
+  alone): the decoder drifts when it re-decodes its own masks, the flow-moved carry damps that.
   Last, the predictor runs the model at 1.25x the side it was trained at (`test_image_size`: the
   full model and camera-only at 320 px on the 256 px camera, the low-resolution model at 240),
   which gives every object more tokens and mask cells; `evaluate --image-size 256` runs the
@@ -776,7 +779,8 @@ def _predictor(args, checkpoint: str | None, variant: str):
     """``build_predictor`` with the command line's device, overlap and cross-modal transfer rules."""
     return build_predictor(checkpoint, variant, args.device, non_overlap="off" if args.allow_overlap else args.non_overlap,
                            cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
-                           cross_refine=tuple(args.cross_refine), image_size=args.image_size)
+                           cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
+                           image_size=args.image_size)
 
 
 def evaluate(args) -> dict:
@@ -808,6 +812,15 @@ def evaluate(args) -> dict:
             "num_sequences": len(seqs), "num_objects": n_obj, "rows": rows}
 
 
+def _share(text: str) -> tuple[str, float]:
+    """``--carry-blend`` items: ``img=0.3``."""
+    m, sep, w = text.partition("=")
+    try:
+        return m, float(w) if sep else float("nan")
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected MODALITY=SHARE such as img=0.3, got {text!r}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sam4d_lite.evaluate", description=__doc__.split("\n")[0])
     p.add_argument("--data", help="a sequence folder or a folder of them")
@@ -828,6 +841,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--non-overlap", default="track", choices=["track", "output", "off"],
                    help="where objects tracked together are kept apart: in what is tracked, carried and "
                         "remembered (track, the default), only in the returned masks (output), nowhere (off)")
+    p.add_argument("--carry-blend", nargs="*", type=_share, default=None, metavar="M=W",
+                   help="share of the carried mask in a tracked frame's logits per modality, e.g. img=0.3 pts=0 "
+                        f"(default {' '.join(f'{m}={w}' for m, w in CARRY_BLEND.items())}; none given: 0)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,
                    help="decoder passes with the other modality's mask moved across on a frame prompted in one "
                         f"modality (default {CROSS_ROUNDS}; 0: the paper's predictor)")
@@ -854,6 +870,8 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument(f"--checkpoint-{v}", default=None,
                        help=f"--all: the {v} model (default: checkpoints/{VARIANT_CHECKPOINTS[v]} if present)")
     a = p.parse_args(argv)
+    if a.carry_blend is not None:
+        a.carry_blend = dict(a.carry_blend)
     if a.all:
         res = run_all(a)
         res["reading"] = READING

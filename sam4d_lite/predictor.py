@@ -55,6 +55,15 @@ DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "sam4d_lite.pt"
 # val and test within 0.6), so 3 stays.
 CROSS_ROUNDS = 3
 CROSS_REFINE = ("img",)  # modalities re-decoded on tracked frames with the other's mask moved across
+# Share of the carried mask in a tracked frame's logits, per modality (SAM4DPredictor carry_blend).
+# Semi-supervised image / LiDAR mIoU, 320 px, image share 0 -> 0.3 (first-frame mask; box):
+#   dev (72 objects)  59.1 / 74.2, 52.6 / 62.7 -> 61.0 / 74.3, 53.9 / 61.6   (0.5: 60.9 / 74.4, 54.3 / 62.1)
+#   val (48)          64.5 / 68.7, 58.7 / 60.5 -> 66.2 / 69.6, 61.2 / 60.8
+#   test (18)         72.4 / 79.0, 64.8 / 67.0 -> 73.5 / 80.2, 67.2 / 67.6   (1 click 64.4 / 65.0 -> 65.5 / 67.7)
+# The LiDAR's carry is moved by the ego-motion only, not by the object's own: a LiDAR share of 0.3
+# as well lowered the LiDAR (dev 61.3 / 72.2, 53.6 / 58.0), so it keeps 0.
+CARRY_BLEND = {"img": 0.3, "pts": 0.0}
+CARRY_PROB_CLAMP = 1e-3  # carried probabilities as logits: within +-6.9
 
 
 @dataclass
@@ -119,14 +128,16 @@ class SAM4DPredictor:
         ``non_overlap_masks``, ``non_overlapping``): on a propagated frame only the object with
         the highest logit keeps a cell or point. ``"track"`` (or True): the constrained masks are
         what is stored, carried and put in memory, so two neighbouring cars that start to merge are
-        pulled apart on the next frame, and a cell lost once stays lost to the memory.
+        pulled apart on the next frame, and a cell lost once is not carried on.
         ``"output"``: only what the predictor returns is constrained; each object is tracked,
         carried and remembered as if alone (SAM2's video predictor with ``non_overlap_masks``,
         whose memory encoder sees the unconstrained masks by default). ``"off"`` (or False): no
         constraint at all. Measured on the dev split (72 objects, semi-supervised, image / LiDAR
         mIoU): "track" first-frame mask 59.1 / 74.2, "output" 47.9 / 60.6 (box 52.6 / 62.7 ->
-        40.9 / 48.5, 1 click 50.0 / 57.3 -> 42.1 / 46.1): objects left to drift onto each other
-        in what they carry and remember do, and the tracked contest is worth 11-14 points.
+        40.9 / 48.5, 1 click 50.0 / 57.3 -> 42.1 / 46.1). It acts through the carry: with the
+        memory encoded from the unconstrained masks the figures stay 59.1 / 74.2, with only the
+        carry unconstrained they fall to 47.9 / 60.6 (the shipped model tracks by its carry,
+        ``docs/ARCHITECTURE.md``).
       cross_rounds: on a frame freshly prompted in one modality only (not a correction), up to this
         many more decoder passes, each with the other modality's mask moved across by the calibration
         as a dense prompt (``mask_transfer.py``; our addition, 0 is the paper's predictor; the sweep
@@ -140,6 +151,15 @@ class SAM4DPredictor:
         when both took it (semi mask 43.7 / 57.8 -> 48.3 / 56.7), and raised both when only the
         image did (-> 47.9 / 60.5; one click 35.5 / 51.3 -> 40.4 / 51.5). It costs one more decoder
         pass per tracked frame.
+      carry_blend: per modality, the share w of the carried mask in a tracked frame's logits:
+        ``(1 - w) * decoded + w * logit(carried)``, for an object whose carry there holds it (our
+        addition; ``{}`` or zeros is the plain decoder output). The decoder is not a stable refiner
+        of its own masks (re-decoding one frame from its own output loses ~9 image IoU points in
+        the first pass, ``bench/decoder_diagnostics.py``), and tracking compounds that every frame;
+        the image carry is moved by the optical flow between the two camera images, so it is
+        already a good guess of the frame's mask, and averaging the two damps the drift (a running
+        average of the logits along the flow). Image 0.3, LiDAR 0 by default (``CARRY_BLEND`` has
+        the measurements).
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
@@ -150,7 +170,8 @@ class SAM4DPredictor:
 
     def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
                  non_overlap: bool | str = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
-                 cross_refine: tuple[str, ...] = CROSS_REFINE, image_size: int | None = None):
+                 cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
+                 image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -165,6 +186,11 @@ class SAM4DPredictor:
         if bad or isinstance(cross_refine, str):
             raise ValueError(f"cross_refine must be a tuple of modalities ('img', 'pts'), got {cross_refine!r}")
         self.cross_refine = tuple(cross_refine) if both else ()
+        blend = dict(CARRY_BLEND if carry_blend is None else carry_blend)
+        bad = {m: w for m, w in blend.items() if m not in ("img", "pts") or not 0 <= float(w) < 1}
+        if bad:
+            raise ValueError(f"carry_blend must map 'img' / 'pts' to a share in [0, 1), got {carry_blend!r}")
+        self.carry_blend = {m: float(w) for m, w in blend.items() if m in model.modalities and w > 0}
         cfg = model.config
         self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
         if self.image_size <= 0 or self.image_size % 16:
@@ -497,6 +523,8 @@ class SAM4DPredictor:
                 out = self.model.decode(frame, prompts, cond)
                 if self.cross_refine:
                     out = self._cross_refine(frame, out, cond)
+                if self.carry_blend:
+                    blend_carry(out.masks, prompts, self.carry_blend)
                 if self.non_overlap == "track":
                     out.masks = {m: non_overlapping(lg, out.object_score[m] > 0) for m, lg in out.masks.items()}
                 entries = self.model.encode_memory(frame, out, is_prompted=False)
@@ -525,6 +553,22 @@ def _same_masks(a: ObjectPrompt, b: ObjectPrompt) -> bool:
         if (p.mask is None) != (q.mask is None) or (p.mask is not None and not torch.equal(p.mask, q.mask)):
             return False
     return True
+
+
+def blend_carry(masks: dict[str, torch.Tensor], carried: list[ObjectPrompt | None], shares: dict[str, float]) -> None:
+    """``masks[m][b] = (1 - w) * masks[m][b] + w * logit(carried mask)`` for ``w = shares[m]``, in
+    place, for the objects whose carried mask in m holds the object (a probability above 0.5
+    somewhere); the others (no carry, or judged absent on the previous frame) keep their logits.
+    ``masks[m]`` (B, ...) logits, ``carried[b]`` object b's carried prompt (``_carried``)."""
+    for m, w in shares.items():
+        rows = [b for b, p in enumerate(carried)
+                if p is not None and m in p.by_modality and p.by_modality[m].mask is not None
+                and float(p.by_modality[m].mask.max()) > 0.5]
+        if not rows:
+            continue
+        prob = torch.stack([carried[b].by_modality[m].mask for b in rows]).to(masks[m])
+        prior = torch.logit(prob.clamp(CARRY_PROB_CLAMP, 1 - CARRY_PROB_CLAMP))
+        masks[m][rows] = (1 - w) * masks[m][rows] + w * prior
 
 
 def non_overlapping(logits: torch.Tensor, present: torch.Tensor) -> torch.Tensor:

@@ -294,3 +294,48 @@ def test_the_predictor_runs_the_model_at_its_test_resolution(seq):
         tiny_config(test_image_size=90)
     with pytest.raises(ValueError, match="image_size"):
         SAM4DPredictor(model, image_size=90)
+
+
+def test_blend_carry_matches_its_formula_and_leaves_objects_without_a_carry():
+    from sam4d_lite.predictor import CARRY_PROB_CLAMP, blend_carry
+
+    g = torch.Generator().manual_seed(0)
+    masks = {"img": torch.randn(4, 6, 6, generator=g) * 5, "pts": torch.randn(4, 10, generator=g) * 5}
+    before = {m: v.clone() for m, v in masks.items()}
+    holds = torch.rand(6, 6, generator=g)
+    holds[0, 0] = 0.9
+    carried = [
+        ObjectPrompt({"img": ModalityPrompt(mask=holds), "pts": ModalityPrompt(mask=torch.rand(10, generator=g))}),
+        None,  # no result on the previous frame
+        ObjectPrompt({"img": ModalityPrompt(mask=torch.full((6, 6), 0.2)), "pts": ModalityPrompt(mask=torch.ones(10))}),
+        ObjectPrompt({"pts": ModalityPrompt(mask=torch.ones(10))}),  # no image carry at all
+    ]
+    blend_carry(masks, carried, {"img": 0.3})
+    for b in range(4):
+        c = carried[b].by_modality.get("img") if carried[b] is not None else None
+        if c is not None and float(c.mask.max()) > 0.5:  # by hand: (1 - w) decoded + w logit(carried)
+            p = c.mask.clamp(CARRY_PROB_CLAMP, 1 - CARRY_PROB_CLAMP)
+            want = 0.7 * before["img"][b] + 0.3 * torch.log(p / (1 - p))
+        else:  # an empty carry (judged absent there) or none keeps the decoder's logits
+            want = before["img"][b]
+        torch.testing.assert_close(masks["img"][b], want)
+    torch.testing.assert_close(masks["pts"], before["pts"])  # share 0: untouched
+
+
+def test_carry_blend_is_checked_and_changes_only_tracked_frames(seq):
+    with pytest.raises(ValueError, match="carry_blend"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), carry_blend={"img": 1.0})
+    with pytest.raises(ValueError, match="carry_blend"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), carry_blend={"rgb": 0.3})
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config())
+    oid, u, v = _some_instance(seq)
+    outs = []
+    for blend in ({}, {"img": 0.5}):
+        pred = SAM4DPredictor(model, carry_blend=blend)
+        state = pred.init_state(seq)
+        pred.add_new_points_or_box(state, 0, oid, points=[[u, v]], labels=[1])
+        outs.append([out for _, _, out in pred.propagate_in_video(state)])
+    plain, blended = outs
+    torch.testing.assert_close(plain[0]["img"], blended[0]["img"])  # the prompted frame keeps its result
+    assert any(not torch.equal(a["img"], b["img"]) for a, b in zip(plain[1:], blended[1:]))
