@@ -816,7 +816,9 @@ def _share(text: str) -> tuple[str, float]:
     """``--carry-blend`` items: ``img=0.3``."""
     m, sep, w = text.partition("=")
     try:
-        return m, float(w) if sep else float("nan")
+        if not sep:
+            raise ValueError
+        return m, float(w)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected MODALITY=SHARE such as img=0.3, got {text!r}") from None
 

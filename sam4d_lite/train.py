@@ -217,7 +217,8 @@ class SimConfig:
     # modality) with this probability: that frame is tracked from memory alone, as SAM2 tracks every
     # frame. Without it the carry answers every tracked frame and the memory attention learns
     # nothing (measured on the shipped weights: dev semi mask 59.1 / 74.2 with the memory bank,
-    # 59.4 / 74.8 with an empty one).
+    # 59.4 / 74.8 with an empty one). 0.5 for a 100-step fine-tune did not teach it either
+    # (docs/HISTORY.md, session 11): a recipe that needs the memory has to start from stage 2.
     carry_none: float = 0.0
 
 
@@ -425,10 +426,14 @@ class TrainConfig:
             "num_sequences": (self.num_sequences >= 1, ">= 1"),
             "frames_per_sequence": (self.frames_per_sequence >= 1, ">= 1"),
             "voxel_size": (self.voxel_size >= 0, ">= 0 (0: the model config's)"),
+            "sim.carry_drop": (0 <= self.sim.carry_drop <= 1, "in [0, 1]"),
+            "sim.carry_none": (0 <= self.sim.carry_none <= 1, "in [0, 1]"),
         }
         for name, (ok, want) in checks.items():
             if not ok:
-                raise ValueError(f"TrainConfig.{name} (--{name.replace('_', '-')}) must be {want}, got {getattr(self, name)!r}")
+                flag = "--" + name.split(".")[-1].replace("_", "-")
+                value = getattr(self.sim, name[4:]) if name.startswith("sim.") else getattr(self, name)
+                raise ValueError(f"TrainConfig.{name} ({flag}) must be {want}, got {value!r}")
 
 
 def curriculum_length(step: int, tc: TrainConfig) -> int:

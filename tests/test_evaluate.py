@@ -134,3 +134,25 @@ def test_interactive_objects_together_score_as_one_at_a_time(setup, mode):
             vals = [a[k][key] for a in alone if a[k][key] is not None]
             assert row[key] == pytest.approx(float(np.mean(vals)), abs=0.5)
     assert any(r["image_miou"] or r["lidar_miou"] for r in together), "all-zero scores would make this vacuous"
+
+
+def test_the_cli_hands_its_predictor_rules_on(setup, monkeypatch):
+    root, _ = setup
+    seen = []
+    build = E.build_predictor
+
+    def spy(*args, **kwargs):
+        seen.append(kwargs)
+        return build(*args, **kwargs)
+
+    monkeypatch.setattr(E, "build_predictor", spy)
+    common = ["--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"), "--protocol", "semi",
+              "--prompts", "1-click", "--max-objects", "1", "--min-pixels", "20", "--min-points", "5", "--quiet"]
+    E.main([*common, "--carry-blend", "img=0.5", "pts=0", "--non-overlap", "output"])
+    E.main([*common, "--carry-blend"])
+    E.main(common)
+    assert seen[0]["carry_blend"] == {"img": 0.5, "pts": 0.0} and seen[0]["non_overlap"] == "output"
+    assert seen[1]["carry_blend"] == {}  # the decoder's logits alone
+    assert seen[2]["carry_blend"] is None and seen[2]["non_overlap"] == "track"  # the predictor's defaults
+    with pytest.raises(SystemExit):
+        E.main([*common, "--carry-blend", "img"])

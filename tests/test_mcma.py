@@ -199,8 +199,10 @@ def test_no_memory_uses_learned_embedding_and_cross_modal_attention():
         )
         assert first["img"].shape == (1, 12, D) and empty["img"].shape == (2, 12, D)
         assert torch.allclose(empty["img"][1], first["img"][0], atol=1e-6)
-        mcma.layers[0]["img"].no_mem_embed.add_(1.0)
-        assert not torch.allclose(mcma(tokens, pos)["img"], first["img"])
+        # Not a constant shift: every LayerNorm after it would remove one, so "+1 everywhere" left
+        # the output equal up to rounding (and this check passed or failed with the CPU's rounding).
+        mcma.layers[0]["img"].no_mem_embed.add_(torch.linspace(-1.0, 1.0, D))
+        assert not torch.allclose(mcma(tokens, pos)["img"], first["img"], atol=1e-3)
         # Eq. 7: the camera tokens depend on the LiDAR tokens ...
         other = dict(tokens, pts=tokens["pts"] + 1)
         assert not torch.allclose(mcma(other, pos)["img"], mcma(tokens, pos)["img"])

@@ -313,6 +313,8 @@ def test_capped_heap_gives_freed_large_blocks_back():
 def test_train_config_names_a_bad_value(field, value):
     with pytest.raises(ValueError, match=f"TrainConfig.{field} "):
         T.TrainConfig(**{field: value})
+    with pytest.raises(ValueError, match=r"TrainConfig.sim.carry_none \(--carry-none\)"):
+        T.TrainConfig(sim=T.SimConfig(carry_none=1.5))
 
 
 def _lrs(tc):
