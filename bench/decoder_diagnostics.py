@@ -11,6 +11,14 @@
    the first carried prompt and no memory, the output is fed back as the next carried prompt on
    the *same* frame, six times. A stable refiner keeps its IoU; tracking compounds whatever is
    lost per pass. Also the mean image centroid offset (pixels, +y is down) per pass.
+3. ``memory_only``: what the memory attention alone gives. The true masks of frame 0 go into the
+   memory; frame 3 is decoded with no prompt at all (no click, no carried mask), attending to that
+   memory (``bank``), to none (``empty``), and to a memory of frame 3's own true masks (``own``:
+   the easiest retrieval there is, the same tokens at the same places); ``carry``, for scale, is the
+   decoder's first pass of a tracked frame (frame 0's true masks carried, the same memory). Mean IoU of
+   the raw masks (the object score not applied) and the share of objects scored present. A memory
+   that tracks has ``bank`` near ``carry`` and ``own`` near 1; a new memory rule or training recipe
+   (notebook 09) can be read off here.
 """
 
 from __future__ import annotations
@@ -98,12 +106,61 @@ def main(argv=None) -> dict:
                 out = model.track_step(feats, model.carry_prompts(feats, logits, scores, feats), [[] for _ in ids])
                 logits, scores = dict(out.masks), dict(out.object_score)
             n += len(ids)
-    res = {"checkpoint": str(a.checkpoint or "shipped"), "stride4_ceiling": ceiling,
+    memory_only = _memory_only(model, seqs, S)
+    res = {"checkpoint": str(a.checkpoint or "shipped"), "stride4_ceiling": ceiling, "memory_only": memory_only,
            "redecode": {"objects": n, "image_iou_per_pass": np.round(hist["img"] / max(n, 1), 3).tolist(),
                         "lidar_iou_per_pass": np.round(hist["pts"] / max(n, 1), 3).tolist(),
                         "image_centroid_dy_px_per_pass": np.round(dy / max(n, 1), 2).tolist()}}
     print(json.dumps(res, indent=2))
     return res
+
+
+def _memory_only(model, seqs, S: int, t: int = 3) -> dict:
+    """Section 3 of the module docstring."""
+    from sam4d_lite import evaluate as E
+    from sam4d_lite.metrics import iou
+    from sam4d_lite.model import FrameInput, mask_to_logits
+
+    sums = {k: np.zeros(4) for k in ("carry", "bank", "empty", "own")}  # img IoU, pts IoU, img present, pts present
+    n = 0
+    with torch.inference_mode():
+        for s in seqs:
+            if len(s.frames) <= t:
+                continue
+            f0, ft = s.frames[0], s.frames[t]
+            ids = [o.obj_id for o in E.select_objects(s, "FRONT")[:8]
+                   if all((fr.instance_maps["FRONT"] == o.obj_id).sum() > 100 and (fr.point_instance == o.obj_id).sum() > 20
+                          for fr in (f0, ft))]
+            if not ids:
+                continue
+            feats = {k: model.encode_frame(FrameInput.from_sequence(s, k), image_size=S) for k in (0, t)}
+
+            def truth_memory(k, fr):
+                """Memory entries of the objects' true masks on frame k (a prompted frame, as the predictor stores it)."""
+                masks = {"img": torch.stack([mask_to_logits("img", _area(fr.instance_maps["FRONT"] == i, S), feats[k])
+                                             for i in ids]),
+                         "pts": torch.stack([mask_to_logits("pts", torch.tensor(fr.point_instance == i), feats[k])
+                                             for i in ids])}
+                out = model.decode(feats[k], [None] * len(ids), model.condition(feats[k], [[] for _ in ids]))
+                out.object_score = {m: torch.full_like(v, 10.0) for m, v in out.object_score.items()}
+                return model.encode_memory(feats[k], out, is_prompted=True, masks=masks), masks, out.object_score
+
+            mem0, masks0, scores0 = truth_memory(0, f0)
+            memt, _, _ = truth_memory(t, ft)
+            carried = model.carry_prompts(feats[0], masks0, scores0, feats[t])
+            runs = {"carry": (carried, [[e] for e in mem0]), "bank": ([None] * len(ids), [[e] for e in mem0]),
+                    "empty": ([None] * len(ids), [[] for _ in ids]), "own": ([None] * len(ids), [[e] for e in memt])}
+            for key, (prompts, memories) in runs.items():
+                out = model.track_step(feats[t], prompts, memories)
+                img = model.upsample_image_logits(out.masks["img"], feats[t]).numpy() > 0
+                for b, i in enumerate(ids):
+                    sums[key] += [iou(img[b], ft.instance_maps["FRONT"] == i),
+                                  iou(out.masks["pts"][b].numpy() > 0, ft.point_instance == i),
+                                  float(out.object_score["img"][b] > 0), float(out.object_score["pts"][b] > 0)]
+            n += len(ids)
+    names = ("image_iou", "lidar_iou", "image_present", "lidar_present")
+    return {"objects": n, "frame": t,
+            **{k: dict(zip(names, np.round(v / max(n, 1), 3).tolist())) for k, v in sums.items()}}
 
 
 if __name__ == "__main__":

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from .metrics import StreamScores, iou
-from .predictor import CARRY_BLEND, CROSS_REFINE, CROSS_ROUNDS
+from .predictor import CARRY_BLEND, CROSS_REFINE, CROSS_ROUNDS, LIDAR_SUPPORT
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
 THING_CLASS_NAMES = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
@@ -761,7 +761,8 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
 
 def build_predictor(checkpoint: str | None, variant: str, device: str, **predictor_kwargs):
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
-    (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``image_size``)."""
+    (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``carry_blend``,
+    ``lidar_support``, ``image_size``)."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
@@ -780,7 +781,7 @@ def _predictor(args, checkpoint: str | None, variant: str):
     return build_predictor(checkpoint, variant, args.device, non_overlap="off" if args.allow_overlap else args.non_overlap,
                            cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
                            cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
-                           image_size=args.image_size)
+                           lidar_support=args.lidar_support, image_size=args.image_size)
 
 
 def evaluate(args) -> dict:
@@ -846,6 +847,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--carry-blend", nargs="*", type=_share, default=None, metavar="M=W",
                    help="share of the carried mask in a tracked frame's logits per modality, e.g. img=0.3 pts=0 "
                         f"(default {' '.join(f'{m}={w}' for m, w in CARRY_BLEND.items())}; none given: 0)")
+    p.add_argument("--lidar-support", type=float, default=LIDAR_SUPPORT, metavar="W",
+                   help="share of the LiDAR's say (its mask, cell by cell) added to a tracked frame's image logits "
+                        f"(default {LIDAR_SUPPORT}; 0: none)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,
                    help="decoder passes with the other modality's mask moved across on a frame prompted in one "
                         f"modality (default {CROSS_ROUNDS}; 0: the paper's predictor)")

@@ -41,6 +41,13 @@ the decoder refines from there. How the predictor uses it (``predictor.py``):
 3. ``cross_refine``: a tracked frame is decoded a second time, each modality's dense prompt the
    higher of its own first-pass mask and the other's moved across; the image takes that second
    output (the LiDAR keeps its first: it drifts less, and taking the second lowered it on val).
+4. ``lidar_support``: the tracked image logits take a share of what the LiDAR mask says about each
+   cell (``lidar_support`` below): a cell the LiDAR sees is pushed towards the object if its points
+   are in the LiDAR mask and away from it if they are not. Where 3 adds the LiDAR's mask as a
+   prompt (a union), this also takes away: a cell whose points the LiDAR labels background (the
+   road below a car the image mask has slid onto, a neighbour) has a LiDAR point to say so. The
+   LiDAR masks drift less over a track than the image masks (semi-supervised, the LiDAR mIoU is
+   the higher on every split), so they keep the image masks where they lie.
 """
 
 from __future__ import annotations
@@ -69,6 +76,22 @@ def lidar_to_image(probs: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
     out = torch.zeros(B, h * w, dtype=probs.dtype, device=probs.device)
     out = out.scatter_reduce(1, cell[ok][None].expand(B, -1), probs[:, ok], "amax")
     return out.view(B, h, w)
+
+
+SUPPORT_CLAMP = 0.05  # lidar_support's probabilities within [c, 1 - c]: logits within +-2.9
+
+
+def lidar_support(probs: torch.Tensor, frame: FrameFeatures, clamp: float = SUPPORT_CLAMP) -> torch.Tensor:
+    """(B, N) per-point probabilities -> (B, h, w) stride-4 logits: in each cell some points project
+    into, the logit of their mean probability (clamped to [clamp, 1 - clamp]); 0, no say, in a cell
+    no point reaches. Unlike ``lidar_to_image`` it says "not the object" too (module docstring, 4)."""
+    cell, ok = point_cells(frame)
+    h, w = frame.image.s4.shape[-2:]
+    idx = cell[ok]
+    total = probs.new_zeros(probs.shape[0], h * w).index_add_(1, idx, probs[:, ok])
+    count = probs.new_zeros(h * w).index_add_(0, idx, probs.new_ones(idx.shape[0]))
+    mean = total / count.clamp(min=1)
+    return (torch.logit(mean.clamp(clamp, 1 - clamp)) * (count > 0)).view(-1, h, w)
 
 
 def image_to_lidar(probs: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:

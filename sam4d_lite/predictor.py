@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
-from .mask_transfer import holds_object, holds_objects, other, transfer
+from .mask_transfer import holds_object, holds_objects, lidar_support, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt, check_modality
@@ -64,6 +64,14 @@ CROSS_REFINE = ("img",)  # modalities re-decoded on tracked frames with the othe
 # as well lowered the LiDAR (dev 61.3 / 72.2, 53.6 / 58.0), so it keeps 0.
 CARRY_BLEND = {"img": 0.3, "pts": 0.0}
 CARRY_PROB_CLAMP = 1e-3  # carried probabilities as logits: within +-6.9
+# Share of the LiDAR's say (mask_transfer.lidar_support) added to a tracked frame's image logits
+# (SAM4DPredictor lidar_support). Semi-supervised image / LiDAR mIoU, 320 px, with the carry blend,
+# share 0 -> 0.5 (first-frame mask; box):
+#   dev (72 objects)  61.0 / 74.3, 53.9 / 61.6 -> 62.0 / 74.4, 55.7 / 62.1   (1.0: 61.7 / 74.7, 55.6 / 62.3)
+#   val (48)          66.2 / 69.6, 61.2 / 60.8 -> 67.1 / 69.3, 61.7 / 61.4
+# The same rule the other way (the image's say, through image_to_lidar, at 0.3 on the LiDAR logits)
+# lowered the LiDAR on dev (62.2 / 74.1, 54.8 / 60.0 with both): the image masks drift more.
+LIDAR_SUPPORT = 0.5
 
 
 @dataclass
@@ -160,6 +168,11 @@ class SAM4DPredictor:
         already a good guess of the frame's mask, and averaging the two damps the drift (a running
         average of the logits along the flow). Image 0.3, LiDAR 0 by default (``CARRY_BLEND`` has
         the measurements).
+      lidar_support: the share of the LiDAR's say added to a tracked frame's image logits, for an
+        object judged present in both modalities whose LiDAR mask holds it: each stride-4 cell that
+        LiDAR points project into moves towards the object if they are in its LiDAR mask, away if
+        they are not (``mask_transfer.lidar_support``; our addition, 0 is the decoder's output).
+        Applied after ``cross_refine`` and before ``carry_blend``; ``LIDAR_SUPPORT`` has the sweep.
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
@@ -171,7 +184,7 @@ class SAM4DPredictor:
     def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
                  non_overlap: bool | str = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
                  cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
-                 image_size: int | None = None):
+                 lidar_support: float = LIDAR_SUPPORT, image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -191,6 +204,9 @@ class SAM4DPredictor:
         if bad:
             raise ValueError(f"carry_blend must map 'img' / 'pts' to a share in [0, 1), got {carry_blend!r}")
         self.carry_blend = {m: float(w) for m, w in blend.items() if m in model.modalities and w > 0}
+        if isinstance(lidar_support, bool) or not isinstance(lidar_support, (int, float)) or not lidar_support >= 0:
+            raise ValueError(f"lidar_support must be a share >= 0, got {lidar_support!r}")
+        self.lidar_support = float(lidar_support) if both else 0.0
         cfg = model.config
         self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
         if self.image_size <= 0 or self.image_size % 16:
@@ -487,6 +503,15 @@ class SAM4DPredictor:
                     getattr(again, name)[m] = getattr(out, name)[m]
         return again
 
+    def _add_lidar_support(self, frame: FrameFeatures, out: TrackOutput) -> None:
+        """``lidar_support``: the image logits of the objects present in both modalities, whose LiDAR
+        mask holds the object, plus the share of ``mask_transfer.lidar_support``; in place."""
+        probs = torch.sigmoid(out.masks["pts"].float())
+        rows = (out.object_score["img"] > 0) & (out.object_score["pts"] > 0) & holds_objects(probs)
+        if bool(rows.any()):
+            say = lidar_support(probs[rows], frame).to(out.masks["img"].dtype)
+            out.masks["img"][rows] = out.masks["img"][rows] + self.lidar_support * say
+
     @torch.inference_mode()
     def propagate_in_video(self, state: InferenceState, start_frame_idx: int | None = None, reverse: bool = False,
                            max_frame_num_to_track: int | None = None) -> Iterator[tuple[int, list[int], dict]]:
@@ -523,6 +548,8 @@ class SAM4DPredictor:
                 out = self.model.decode(frame, prompts, cond)
                 if self.cross_refine:
                     out = self._cross_refine(frame, out, cond)
+                if self.lidar_support:
+                    self._add_lidar_support(frame, out)
                 if self.carry_blend:
                     blend_carry(out.masks, prompts, self.carry_blend)
                 if self.non_overlap == "track":

@@ -220,6 +220,16 @@ class SimConfig:
     # 59.4 / 74.8 with an empty one). 0.5 for a 100-step fine-tune did not teach it either
     # (docs/HISTORY.md, session 11): a recipe that needs the memory has to start from stage 2.
     carry_none: float = 0.0
+    # On a tracked frame, each object's carried image mask is moved by a random shift and scale
+    # (``jitter_carry``) with this probability: MaskTrack's deformed previous masks (Perazzi et al.,
+    # CVPR 2017). In 2-4 frame training clips the carry is rarely as far off as after 15 frames of
+    # tracking, so the decoder learns to trust it; at inference it then follows its own drift.
+    # Measured, 100 steps from the shipped weights (4-frame clips, lr 1e-3), dev semi image / LiDAR
+    # mIoU, first-frame mask; box: 0.5 gave 62.1 / 72.1, 54.4 / 59.0; the same fine-tune without it
+    # 62.3 / 74.7, 53.1 / 61.3 (the shipped weights 61.0 / 74.3, 53.9 / 61.6): the LiDAR lost, so 0.
+    carry_jitter: float = 0.0
+    jitter_shift: float = 0.15  # the largest shift, a fraction of the mask's extent along each axis
+    jitter_scale: float = 0.15  # scales drawn in [1 - s, 1 + s] about the mask's centroid
 
 
 CATEGORY_MODALITIES = {"both": ("img", "pts"), "img": ("img",), "pts": ("pts",)}
@@ -310,6 +320,41 @@ def drop_carry(prompts: list[ObjectPrompt | None], rng: np.random.Generator, p: 
     return out
 
 
+def jitter_carry(prompts: list[ObjectPrompt | None], rng: np.random.Generator, p: float,
+                 max_shift: float = 0.15, max_scale: float = 0.15) -> list[ObjectPrompt | None]:
+    """``SimConfig.carry_jitter``: each carried image mask (h, w) holding the object is, with
+    probability p, resampled under a random similarity about its probability-weighted centroid:
+    scale ``s`` in [1 - max_scale, 1 + max_scale], then a shift of up to ``max_shift`` of its extent
+    (four probability-weighted standard deviations) along each axis. Bilinear, zeros outside."""
+    if p <= 0:
+        return prompts
+    out = []
+    for pr in prompts:
+        mp = None if pr is None else pr.by_modality.get("img")
+        if mp is None or mp.mask is None or float(mp.mask.max()) <= 0.5 or rng.random() >= p:
+            out.append(pr)
+            continue
+        m = mp.mask
+        h, w = m.shape
+        ys = (torch.arange(h, dtype=m.dtype) + 0.5) / h * 2 - 1  # grid_sample's coordinates
+        xs = (torch.arange(w, dtype=m.dtype) + 0.5) / w * 2 - 1
+        mass = m.sum()
+        cy, cx = (m.sum(1) @ ys) / mass, (m.sum(0) @ xs) / mass
+        sy = ((m.sum(1) @ (ys - cy) ** 2) / mass).sqrt()
+        sx = ((m.sum(0) @ (xs - cx) ** 2) / mass).sqrt()
+        s = 1.0 + float(rng.uniform(-max_scale, max_scale))
+        dx, dy = (float(v) for v in rng.uniform(-max_shift, max_shift, 2))
+        dx, dy = dx * 4 * float(sx), dy * 4 * float(sy)  # a box of side L has a deviation of L / 3.5
+        # Output cell x shows the input at c + (x - c - d) / s: the mask scaled about c, then moved by d.
+        gx = (cx + (xs - cx - dx) / s)[None, :].expand(h, w)
+        gy = (cy + (ys - cy - dy) / s)[:, None].expand(h, w)
+        grid = torch.stack([gx, gy], -1)
+        moved = F.grid_sample(m[None, None], grid[None], mode="bilinear", padding_mode="zeros",
+                              align_corners=False)[0, 0]
+        out.append(ObjectPrompt({**pr.by_modality, "img": ModalityPrompt(mask=moved)}))
+    return out
+
+
 def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w: LossWeights,
              recompute_encoders: bool = False) -> tuple[torch.Tensor, dict]:
     """Track one clip with simulated prompts; returns the mean loss over frames and log values.
@@ -363,6 +408,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
                 b.add(e)
             continue
         carried = drop_carry(model.carry_prompts(*prev, feats), rng, sim.carry_drop, sim.carry_none)
+        carried = jitter_carry(carried, rng, sim.carry_jitter, sim.jitter_shift, sim.jitter_scale)
         if t == second:
             out = model.track_step(feats, carried, memories)
             add(*step_loss(model, out, cf, feats, w))
@@ -428,6 +474,9 @@ class TrainConfig:
             "voxel_size": (self.voxel_size >= 0, ">= 0 (0: the model config's)"),
             "sim.carry_drop": (0 <= self.sim.carry_drop <= 1, "in [0, 1]"),
             "sim.carry_none": (0 <= self.sim.carry_none <= 1, "in [0, 1]"),
+            "sim.carry_jitter": (0 <= self.sim.carry_jitter <= 1, "in [0, 1]"),
+            "sim.jitter_shift": (0 <= self.sim.jitter_shift <= 1, "in [0, 1]"),
+            "sim.jitter_scale": (0 <= self.sim.jitter_scale < 1, "in [0, 1)"),
         }
         for name, (ok, want) in checks.items():
             if not ok:
@@ -729,6 +778,12 @@ def main(argv: list[str] | None = None) -> None:
                    help="probability that a tracked object's carried mask is emptied in one modality")
     p.add_argument("--carry-none", type=float, default=SimConfig.carry_none,
                    help="probability that a tracked object gets no carried mask at all (tracked from memory alone)")
+    p.add_argument("--carry-jitter", type=float, default=SimConfig.carry_jitter,
+                   help="probability that a tracked object's carried image mask is shifted and scaled at random")
+    p.add_argument("--jitter-shift", type=float, default=SimConfig.jitter_shift,
+                   help="largest carry shift, a fraction of the mask's extent")
+    p.add_argument("--jitter-scale", type=float, default=SimConfig.jitter_scale,
+                   help="carry scales drawn in [1 - s, 1 + s]")
     p.add_argument("--recompute-encoders", action="store_true",
                    help="activation checkpointing of the encoders (peak memory down, time per step up)")
     p.add_argument("--no-recompute-heads", dest="recompute_heads", action="store_false",
@@ -746,7 +801,9 @@ def main(argv: list[str] | None = None) -> None:
     tc = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)
                         if f.type in ("int", "float", int, float) and f.name != "image_size"},
                      variant=a.variant, image_size=a.image_size, split=a.split, recompute_encoders=a.recompute_encoders,
-                     recompute_heads=a.recompute_heads, sim=SimConfig(carry_drop=a.carry_drop, carry_none=a.carry_none))
+                     recompute_heads=a.recompute_heads,
+                     sim=SimConfig(carry_drop=a.carry_drop, carry_none=a.carry_none, carry_jitter=a.carry_jitter,
+                                   jitter_shift=a.jitter_shift, jitter_scale=a.jitter_scale))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)

@@ -18,6 +18,11 @@ def test_decoder_diagnostics_by_definition(capsys):
     assert r["objects"] > 0 and len(r["image_iou_per_pass"]) == 2
     assert r["lidar_iou_per_pass"][0] == 1.0  # pass 0 is the truth itself (per point: no resampling)
     assert 0 < r["image_iou_per_pass"][0] < 1  # the truth at stride 4, upsampled
+    mem = res["memory_only"]
+    assert mem["objects"] > 0 and set(mem) == {"objects", "frame", "carry", "bank", "empty", "own"}
+    for key in ("carry", "bank", "empty", "own"):
+        assert all(0 <= v <= 1 for v in mem[key].values()), mem[key]
+    assert mem["carry"]["image_iou"] > 0.3 and mem["carry"]["lidar_iou"] > 0.3  # the shipped model tracks by its carry
     assert '"stride4_ceiling"' in capsys.readouterr().out
 
 

@@ -11,7 +11,7 @@ from data_synth import SceneConfig, generate_sequence, save_sequence
 from sam4d_lite import evaluate as E
 from sam4d_lite.checkpoint import save_model
 from sam4d_lite.model import SAM4DLite
-from sam4d_lite.predictor import SAM4DPredictor
+from sam4d_lite.predictor import LIDAR_SUPPORT, SAM4DPredictor
 from sam4d_lite.train import tiny_config
 
 KEYS = {"prompt", "prompt_modality", "image_miou", "image_jf", "image_nmp", "lidar_miou", "lidar_nmp"}
@@ -148,11 +148,13 @@ def test_the_cli_hands_its_predictor_rules_on(setup, monkeypatch):
     monkeypatch.setattr(E, "build_predictor", spy)
     common = ["--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"), "--protocol", "semi",
               "--prompts", "1-click", "--max-objects", "1", "--min-pixels", "20", "--min-points", "5", "--quiet"]
-    E.main([*common, "--carry-blend", "img=0.5", "pts=0", "--non-overlap", "output"])
+    E.main([*common, "--carry-blend", "img=0.5", "pts=0", "--non-overlap", "output", "--lidar-support", "0"])
     E.main([*common, "--carry-blend"])
     E.main(common)
     assert seen[0]["carry_blend"] == {"img": 0.5, "pts": 0.0} and seen[0]["non_overlap"] == "output"
+    assert seen[0]["lidar_support"] == 0
     assert seen[1]["carry_blend"] == {}  # the decoder's logits alone
     assert seen[2]["carry_blend"] is None and seen[2]["non_overlap"] == "track"  # the predictor's defaults
+    assert seen[2]["lidar_support"] == LIDAR_SUPPORT
     with pytest.raises(SystemExit):
         E.main([*common, "--carry-blend", "img"])

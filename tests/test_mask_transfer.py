@@ -69,6 +69,25 @@ def test_lidar_to_image_is_the_max_over_the_points_of_each_cell(frame):
     assert np.allclose(got.numpy(), want) and want.sum() > 0
 
 
+def test_lidar_support_is_the_logit_of_the_mean_over_the_points_of_each_cell(frame):
+    g = torch.Generator().manual_seed(1)
+    probs = torch.rand(2, frame.num_points, generator=g)
+    probs[1] = (probs[1] > 0.5).float()  # 0 / 1 probabilities hit both clamps
+    got = T.lidar_support(probs, frame)
+    h4, w4 = frame.image.s4.shape[-2:]
+    total, count = np.zeros((2, h4, w4)), np.zeros((h4, w4))
+    for i, (r, c, _, ok) in enumerate(_point_cells_loop(frame)):
+        if ok:
+            total[:, r, c] += probs[:, i].numpy()
+            count[r, c] += 1
+    c = T.SUPPORT_CLAMP
+    mean = np.clip(total / np.maximum(count, 1), c, 1 - c)
+    want = np.where(count > 0, np.log(mean / (1 - mean)), 0.0)  # no point in a cell: no say
+    assert got.shape == (2, h4, w4) and (count > 0).any() and (count == 0).any()
+    assert np.allclose(got.numpy(), want, atol=1e-5)
+    assert got.abs().max() <= np.log((1 - c) / c) + 1e-5
+
+
 def test_image_to_lidar_keeps_the_points_of_the_mask_within_the_depth_window(seq, frame):
     _, sel = _visible_object(seq, frame)
     cells = _point_cells_loop(frame)

@@ -6,6 +6,7 @@ import pytest
 import torch
 
 from data_synth import SceneConfig, generate_sequence
+from sam4d_lite import mask_transfer
 from sam4d_lite.memory import MemoryBank
 from sam4d_lite.model import FrameInput, SAM4DLite
 from sam4d_lite.predictor import SAM4DPredictor
@@ -339,3 +340,42 @@ def test_carry_blend_is_checked_and_changes_only_tracked_frames(seq):
     plain, blended = outs
     torch.testing.assert_close(plain[0]["img"], blended[0]["img"])  # the prompted frame keeps its result
     assert any(not torch.equal(a["img"], b["img"]) for a, b in zip(plain[1:], blended[1:]))
+
+
+def test_lidar_support_is_checked_and_moves_only_tracked_image_logits(seq, monkeypatch):
+    for bad in (-0.1, "0.5", True):
+        with pytest.raises(ValueError, match="lidar_support"):
+            SAM4DPredictor(SAM4DLite(tiny_config()), lidar_support=bad)
+    assert SAM4DPredictor(SAM4DLite(tiny_config(modalities=("img",))), lidar_support=0.5).lidar_support == 0
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config())
+    oid, u, v = _some_instance(seq)
+    # An untrained model's LiDAR masks may hold nothing: make every object present and its LiDAR
+    # mask hold half the points, so that the rule has something to add.
+    real = model.decode
+
+    def decode(frame, prompts, cond, **kw):
+        out = real(frame, prompts, cond, **kw)
+        n = out.masks["pts"].shape[-1]
+        out.masks["pts"] = torch.where(torch.arange(n) % 2 == 0, 5.0, -5.0).expand_as(out.masks["pts"]).clone()
+        for m in out.object_score:
+            out.object_score[m] = torch.full_like(out.object_score[m], 3.0)
+        return out
+
+    monkeypatch.setattr(model, "decode", decode)
+    outs = []
+    for w in (0.0, 0.5):
+        pred = SAM4DPredictor(model, lidar_support=w, carry_blend={})
+        state = pred.init_state(seq)
+        pred.add_new_points_or_box(state, 0, oid, points=[[u, v]], labels=[1])
+        list(pred.propagate_in_video(state, max_frame_num_to_track=2))
+        outs.append(state.objects[oid].results)
+    plain, supported = outs
+    assert torch.equal(plain[0].logits["img"], supported[0].logits["img"])  # the prompted frame: untouched
+    for t in (1, 2):
+        assert torch.equal(plain[t].logits["pts"], supported[t].logits["pts"])  # the LiDAR: untouched
+    # Frame 1 is decoded from the same carry in both runs (frame 2 from each run's own frame 1).
+    probs = torch.sigmoid(plain[1].logits["pts"].float())[None]
+    want = plain[1].logits["img"].float() + 0.5 * mask_transfer.lidar_support(probs, pred.frame_features(state, 1))[0]
+    assert not torch.allclose(want, plain[1].logits["img"].float())
+    torch.testing.assert_close(supported[1].logits["img"].float(), want, atol=2e-2, rtol=1e-3)  # float16 results

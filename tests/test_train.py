@@ -212,6 +212,45 @@ def test_drop_carry_empties_one_modality_of_two():
     assert drop_carry(prompts, np.random.default_rng(0), 0.0, p_none=1.0) == [None] * len(prompts)
 
 
+def test_jitter_carry_moves_and_scales_the_image_mask_about_its_centroid():
+    import numpy as np
+    import torch
+
+    from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
+    from sam4d_lite.train import jitter_carry
+
+    m = torch.zeros(64, 64)
+    m[20:36, 24:32] = 1.0  # 16 rows x 8 columns, far from the borders
+    lidar = torch.rand(9)
+    prompts = [ObjectPrompt({"img": ModalityPrompt(mask=m), "pts": ModalityPrompt(mask=lidar)})]
+
+    def centroid(x):
+        ys, xs = torch.meshgrid(torch.arange(64.0), torch.arange(64.0), indexing="ij")
+        return float((x * ys).sum() / x.sum()), float((x * xs).sum() / x.sum())
+
+    # No shift, no scale: the mask comes back as it was (grid_sample at the cell centres).
+    same = jitter_carry(prompts, np.random.default_rng(0), 1.0, 0.0, 0.0)[0]
+    torch.testing.assert_close(same.by_modality["img"].mask, m, atol=1e-5, rtol=0)
+    for seed in range(5):
+        out = jitter_carry(prompts, np.random.default_rng(seed), 1.0, 0.2, 0.2)[0]
+        moved = out.by_modality["img"].mask
+        # The same draws as jitter_carry: the gate, the scale, the two shifts (fractions of 4 std).
+        rng = np.random.default_rng(seed)
+        rng.random()
+        s = 1.0 + rng.uniform(-0.2, 0.2)
+        fx, fy = rng.uniform(-0.2, 0.2, 2)
+        std_y, std_x = np.sqrt((16**2 - 1) / 12), np.sqrt((8**2 - 1) / 12)  # of a uniform block of cells
+        cy, cx = centroid(moved)
+        assert abs(cy - (27.5 + fy * 4 * std_y)) < 0.05 and abs(cx - (27.5 + fx * 4 * std_x)) < 0.05
+        assert abs(float(moved.sum()) / float(m.sum()) - s * s) < 0.06  # area scales by s^2
+        assert out.by_modality["pts"].mask is lidar  # the LiDAR carry is left alone
+    assert prompts[0].by_modality["img"].mask is m  # the inputs are left alone
+    # Nothing to move: no carry, an empty image carry, p = 0
+    empty = ObjectPrompt({"img": ModalityPrompt(mask=torch.zeros(64, 64))})
+    assert jitter_carry([None, empty], np.random.default_rng(0), 1.0) == [None, empty]
+    assert jitter_carry(prompts, np.random.default_rng(0), 0.0) is prompts
+
+
 def _pts_step(present: bool, logits: torch.Tensor, gt: torch.Tensor, iou_pred: torch.Tensor):
     """step_loss on one LiDAR object with the given candidates (1, K, N), by hand-made inputs."""
     from types import SimpleNamespace
@@ -315,6 +354,8 @@ def test_train_config_names_a_bad_value(field, value):
         T.TrainConfig(**{field: value})
     with pytest.raises(ValueError, match=r"TrainConfig.sim.carry_none \(--carry-none\)"):
         T.TrainConfig(sim=T.SimConfig(carry_none=1.5))
+    with pytest.raises(ValueError, match=r"TrainConfig.sim.jitter_scale \(--jitter-scale\)"):
+        T.TrainConfig(sim=T.SimConfig(jitter_scale=1.0))
 
 
 def _lrs(tc):
