@@ -716,6 +716,9 @@ numbers of this run. What to keep in mind when reading them:
   A tracked frame's image logits are 0.7 of the decoder's and 0.3 of the carried mask's
   (`SAM4DPredictor(carry_blend=...)`, `evaluate --carry-blend` with no value for the decoder's
   alone): the decoder drifts when it re-decodes its own masks, the flow-moved carry damps that.
+  Each image cell the LiDAR sees then takes half the logit of its points' LiDAR mask
+  (`SAM4DPredictor(lidar_support=...)`, `evaluate --lidar-support 0` for none): the LiDAR masks
+  drift less, and their points say where the object is not as well as where it is.
   Last, the predictor runs the model at 1.25x the side it was trained at (`test_image_size`: the
   full model and camera-only at 320 px on the 256 px camera, the low-resolution model at 240),
   which gives every object more tokens and mask cells; `evaluate --image-size 256` runs the
@@ -762,7 +765,7 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
 def build_predictor(checkpoint: str | None, variant: str, device: str, **predictor_kwargs):
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
     (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``carry_blend``,
-    ``lidar_support``, ``image_size``)."""
+    ``lidar_support``, ``lift_clicks``, ``image_size``)."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
@@ -781,7 +784,8 @@ def _predictor(args, checkpoint: str | None, variant: str):
     return build_predictor(checkpoint, variant, args.device, non_overlap="off" if args.allow_overlap else args.non_overlap,
                            cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
                            cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
-                           lidar_support=args.lidar_support, image_size=args.image_size)
+                           lidar_support=args.lidar_support, lift_clicks=not args.no_lift_clicks,
+                           image_size=args.image_size)
 
 
 def evaluate(args) -> dict:
@@ -850,6 +854,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lidar-support", type=float, default=LIDAR_SUPPORT, metavar="W",
                    help="share of the LiDAR's say (its mask, cell by cell) added to a tracked frame's image logits "
                         f"(default {LIDAR_SUPPORT}; 0: none)")
+    p.add_argument("--no-lift-clicks", action="store_true",
+                   help="do not add an image click's LiDAR point as a LiDAR click (the paper's predictor)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,
                    help="decoder passes with the other modality's mask moved across on a frame prompted in one "
                         f"modality (default {CROSS_ROUNDS}; 0: the paper's predictor)")

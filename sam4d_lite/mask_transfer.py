@@ -48,6 +48,15 @@ the decoder refines from there. How the predictor uses it (``predictor.py``):
    road below a car the image mask has slid onto, a neighbour) has a LiDAR point to say so. The
    LiDAR masks drift less over a track than the image masks (semi-supervised, the LiDAR mIoU is
    the higher on every split), so they keep the image masks where they lie.
+
+Clicks move too (``lift_clicks``): an image click is a ray, and the prompt fields carry it into the
+LiDAR as such (a Gaussian over the points that project near the click, whatever their depth:
+the car, the wall behind it and the road in front). The LiDAR itself says which surface the
+pixel shows: the point nearest the camera among those projecting within ``LIFT_RADIUS`` of the
+click (with ``LIFT_DEPTH_SPAN`` of slack for the beam's spacing, the one projecting closest). The
+predictor adds it as a LiDAR click with the image click's label (``SAM4DPredictor(lift_clicks=...)``).
+A LiDAR click needs no lifting: a 3D point projects to one pixel, which its image field already
+centres on.
 """
 
 from __future__ import annotations
@@ -76,6 +85,32 @@ def lidar_to_image(probs: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
     out = torch.zeros(B, h * w, dtype=probs.dtype, device=probs.device)
     out = out.scatter_reduce(1, cell[ok][None].expand(B, -1), probs[:, ok], "amax")
     return out.view(B, h, w)
+
+
+# Cross-modal, one image click, image / LiDAR mIoU: dev (72 objects) no lift 53.6 / 47.5 -> radius 4
+# 62.6 / 55.8 (8: 61.4 / 54.7), 3 clicks 65.1 / 85.0 -> 68.8 / 86.1; test (18) 52.6 / 47.9 -> 60.7 / 63.3.
+LIFT_RADIUS = 4.0  # model pixels (one stride-4 cell) around an image click to look for its LiDAR point
+LIFT_DEPTH_SPAN = 1.0  # metres behind the nearest of them still in the running (the closest in the image wins)
+
+
+def lift_clicks(uv: torch.Tensor, frame: FrameFeatures, radius: float = LIFT_RADIUS,
+                depth_span: float = LIFT_DEPTH_SPAN) -> tuple[torch.Tensor, torch.Tensor]:
+    """Image clicks ``uv`` (P, 2) model pixels -> LiDAR points (Q, 3) metres in the LiDAR frame and
+    the indices (Q,) of the clicks they lift (module docstring). A click no point projects near
+    (the sky, a car beyond the LiDAR's range) lifts to nothing."""
+    puv, z = projected_points(frame)
+    pts, which = [], []
+    for i, c in enumerate(uv.to(puv)):
+        d = (puv - c).norm(dim=1)
+        near = (d < radius) & (z > 0.1)
+        if not bool(near.any()):
+            continue
+        front = near & (z <= z[near].min() + depth_span)
+        pts.append(frame.points[int(torch.argmin(d.masked_fill(~front, float("inf"))))])
+        which.append(i)
+    if not pts:
+        return frame.points.new_zeros((0, 3)), torch.zeros(0, dtype=torch.long)
+    return torch.stack(pts), torch.tensor(which, dtype=torch.long)
 
 
 SUPPORT_CLAMP = 0.05  # lidar_support's probabilities within [c, 1 - c]: logits within +-2.9

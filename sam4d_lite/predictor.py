@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
-from .mask_transfer import holds_object, holds_objects, lidar_support, other, transfer
+from .mask_transfer import holds_object, holds_objects, lidar_support, lift_clicks, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt, check_modality
@@ -173,6 +173,12 @@ class SAM4DPredictor:
         LiDAR points project into moves towards the object if they are in its LiDAR mask, away if
         they are not (``mask_transfer.lidar_support``; our addition, 0 is the decoder's output).
         Applied after ``cross_refine`` and before ``carry_blend``; ``LIDAR_SUPPORT`` has the sweep.
+      lift_clicks: an image click on a frame where the object has no LiDAR click or box also reaches
+        the decoder as a LiDAR click on the surface the LiDAR sees at that pixel, with its label
+        (``mask_transfer.lift_clicks``; our addition, False is the paper's predictor). The prompt
+        fields carry an image click into the LiDAR as a ray (every point projecting near it); the
+        lifted click says which depth. With it, a single image click is two clicks and is decoded
+        with one output, not SAM's three candidates.
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
@@ -184,7 +190,7 @@ class SAM4DPredictor:
     def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
                  non_overlap: bool | str = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
                  cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
-                 lidar_support: float = LIDAR_SUPPORT, image_size: int | None = None):
+                 lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -207,6 +213,7 @@ class SAM4DPredictor:
         if isinstance(lidar_support, bool) or not isinstance(lidar_support, (int, float)) or not lidar_support >= 0:
             raise ValueError(f"lidar_support must be a share >= 0, got {lidar_support!r}")
         self.lidar_support = float(lidar_support) if both else 0.0
+        self.lift_clicks = bool(lift_clicks) and both
         cfg = model.config
         self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
         if self.image_size <= 0 or self.image_size % 16:
@@ -388,6 +395,8 @@ class SAM4DPredictor:
         """One decoder pass of a prompted frame on its conditioned tokens ``cond``; a mask prompt is
         the output, as SAM2 does. Returns the output and those given masks as logits (what the
         memory encoder must see)."""
+        if self.lift_clicks:
+            call = self._lifted(call, frame)
         out = self.model.decode(frame, [call], cond, multimask=self._multimask(call))
         override = {}
         for m in self.modalities:
@@ -398,6 +407,19 @@ class SAM4DPredictor:
             out.masks[m] = v
             out.object_score[m] = torch.full_like(out.object_score[m], 10.0)
         return out, override
+
+    def _lifted(self, call: ObjectPrompt, frame: FrameFeatures) -> ObjectPrompt:
+        """``lift_clicks``: ``call`` plus its image clicks lifted to LiDAR clicks, when it has no LiDAR
+        click or box of its own (a copy; ``call`` itself as it is otherwise)."""
+        img, pts = call.by_modality.get("img"), call.by_modality.get("pts")
+        if img is None or img.points is None or (pts is not None and (pts.points is not None or pts.box is not None)):
+            return call
+        xyz, which = lift_clicks(img.points, frame)
+        if not len(which):
+            return call
+        call = _copy_prompt(call)
+        call.get("pts").points, call.get("pts").labels = xyz, img.labels[which]
+        return call
 
     def _unprompted(self, prompt: ObjectPrompt) -> tuple[str, ...]:
         """The modalities ``prompt`` gives nothing in (no click, box or mask)."""

@@ -88,6 +88,59 @@ def test_lidar_support_is_the_logit_of_the_mean_over_the_points_of_each_cell(fra
     assert got.abs().max() <= np.log((1 - c) / c) + 1e-5
 
 
+def test_lift_clicks_picks_the_nearest_surface_projecting_near_each_click(frame):
+    cells = _point_cells_loop(frame)
+    cam = frame.camera
+    uv, z = project(frame.points.double().numpy(), cam.K.double().numpy(), cam.camera_to_lidar.double().numpy())
+    uv, z = np.asarray(uv), np.asarray(z)
+    seen = [i for i, c in enumerate(cells) if c[3]]
+    clicks = torch.tensor(np.stack([uv[seen[0]], uv[seen[len(seen) // 2]], [-50.0, -50.0]]), dtype=torch.float32)
+    xyz, which = T.lift_clicks(clicks, frame)
+    assert which.tolist() == [0, 1]  # the third click is off the image: nothing projects near it
+    for q, i in zip(xyz, which):
+        c = clicks[i].double().numpy()
+        d = np.linalg.norm(uv - c, axis=1)
+        near = [k for k in range(len(z)) if d[k] < T.LIFT_RADIUS and z[k] > 0.1]
+        zmin = min(z[k] for k in near)
+        front = [k for k in near if z[k] <= zmin + T.LIFT_DEPTH_SPAN]
+        best = min(front, key=lambda k: d[k])
+        assert torch.equal(q, frame.points[best])
+    none_xyz, none_which = T.lift_clicks(clicks[2:], frame)
+    assert none_xyz.shape == (0, 3) and none_which.numel() == 0
+
+
+def test_an_image_click_reaches_the_decoder_lifted_into_the_lidar(seq, monkeypatch):
+    """lift_clicks: the decoder's call for an image click holds a LiDAR click, the lifted point with
+    the click's label; not when the user clicked in the LiDAR too, nor with lift_clicks off; the
+    stored prompt stays the user's."""
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config())
+    oid = int(np.unique(seq.frames[0].instance_maps["FRONT"])[-1])
+    v, u = np.argwhere(seq.frames[0].instance_maps["FRONT"] == oid)[0]
+    for lift in (True, False):
+        pred = SAM4DPredictor(model, lift_clicks=lift, cross_rounds=0)
+        state = pred.init_state(seq)
+        seen = []
+        real = pred.model.decode
+        monkeypatch.setattr(pred.model, "decode", lambda f, prompts, c, **kw: seen.append(prompts[0]) or real(f, prompts, c, **kw))
+        pred.add_new_points_or_box(state, 0, oid, points=[[u, v], [2, 2]], labels=[1, 0])
+        call, stored = seen[-1], state.objects[oid].prompts[0]
+        assert "pts" not in stored.by_modality  # the user's prompt is left as given
+        frame = pred.frame_features(state, 0)
+        xyz, which = T.lift_clicks(call.by_modality["img"].points, frame)
+        if lift and len(which):
+            assert torch.equal(call.by_modality["pts"].points, xyz)
+            assert torch.equal(call.by_modality["pts"].labels, torch.tensor([1, 0])[which])
+        else:
+            assert call.by_modality.get("pts") is None or call.by_modality["pts"].points is None
+        # A LiDAR click of the user's own: nothing is lifted
+        pred.add_new_points_or_box(state, 0, oid, points=[frame.points[0].tolist()], labels=[1], modality="pts",
+                                   clear_old_points=False)
+        assert torch.allclose(seen[-1].by_modality["pts"].points, frame.points[:1])
+        monkeypatch.undo()
+    assert len(which), "no click lifted: the check above was vacuous"
+
+
 def test_image_to_lidar_keeps_the_points_of_the_mask_within_the_depth_window(seq, frame):
     _, sel = _visible_object(seq, frame)
     cells = _point_cells_loop(frame)

@@ -184,9 +184,10 @@ def test_propagated_frames_get_the_carried_masks(seq, carry, monkeypatch):
 def test_a_correction_click_refines_both_modalities(seq, found_in_lidar, monkeypatch):
     """A corrective image click (clear_old_points=False) sends the frame's previous masks of every
     modality the object was found in as dense prompts, as the trainer's corrective prompts do;
-    a modality where it was judged absent gets none."""
+    a modality where it was judged absent gets none. (Without lifting the image clicks into the
+    LiDAR, which adds LiDAR clicks: test_mask_transfer.py.)"""
     torch.manual_seed(0)
-    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()), lift_clicks=False)
     state = pred.init_state(seq)
     oid, u, v = _some_instance(seq)
     pred.add_new_points_or_box(state, 0, oid, points=[[u, v]], labels=[1])
@@ -210,9 +211,10 @@ def test_a_correction_click_refines_both_modalities(seq, found_in_lidar, monkeyp
 def test_a_click_on_a_tracked_frame_refines_a_single_mask(seq, monkeypatch):
     """SAM's rule: several candidates only for a lone click with nothing else; a click that refines
     a tracked frame comes with that frame's masks, so it gets one output (as in training). Without
-    the cross-modal rounds, which decode the frame again with masks (test_mask_transfer.py)."""
+    the cross-modal rounds, which decode the frame again with masks, and the lifted clicks, which
+    make one click two (test_mask_transfer.py)."""
     torch.manual_seed(0)
-    pred = SAM4DPredictor(SAM4DLite(tiny_config()), cross_rounds=0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()), cross_rounds=0, lift_clicks=False)
     state = pred.init_state(seq)
     oid, u, v = _some_instance(seq)
     calls = []
