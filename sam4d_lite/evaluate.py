@@ -709,8 +709,10 @@ numbers of this run. What to keep in mind when reading them:
   left where they were recorded), not Eq. 8 alone. The predictor adds a third thing: a mask in one
   modality moved to the other by the calibration, as a dense prompt there (`mask_transfer.py`: on a
   frame prompted in one modality, for an object absent from one modality's carry, and as a second
-  image pass on every tracked frame). The cross-modal figures of Table 1 rest on it; `evaluate
-  --cross-rounds 0 --no-cross-pickup --cross-refine` gives the decoder alone. And the image masks
+  image pass on every tracked frame), and an image click also goes to the decoder as a LiDAR
+  click on the point the LiDAR sees at that pixel. The cross-modal figures of Table 1 rest on
+  these; `evaluate --cross-rounds 0 --no-cross-pickup --cross-refine --no-lift-clicks` gives the
+  decoder alone. And the image masks
   reach the camera's resolution by a guided filter along the image's edges instead of bilinearly
   (`guided_upsampling.py`; `SAM4DConfig(guided_radius=0)` for SAM2's bilinear upsampling).
   A tracked frame's image logits are 0.7 of the decoder's and 0.3 of the carried mask's
