@@ -120,6 +120,7 @@ def _memory_only(model, seqs, S: int, t: int = 3) -> dict:
     from sam4d_lite import evaluate as E
     from sam4d_lite.metrics import iou
     from sam4d_lite.model import FrameInput, mask_to_logits
+    from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
 
     sums = {k: np.zeros(4) for k in ("carry", "bank", "empty", "own")}  # img IoU, pts IoU, img present, pts present
     n = 0
@@ -137,11 +138,11 @@ def _memory_only(model, seqs, S: int, t: int = 3) -> dict:
 
             def truth_memory(k, fr):
                 """Memory entries of the objects' true masks on frame k (a prompted frame, as the predictor stores it)."""
-                masks = {"img": torch.stack([mask_to_logits("img", _area(fr.instance_maps["FRONT"] == i, S), feats[k])
-                                             for i in ids]),
-                         "pts": torch.stack([mask_to_logits("pts", torch.tensor(fr.point_instance == i), feats[k])
-                                             for i in ids])}
-                out = model.decode(feats[k], [None] * len(ids), model.condition(feats[k], [[] for _ in ids]))
+                given = [{"img": _area(fr.instance_maps["FRONT"] == i, S), "pts": torch.tensor(fr.point_instance == i)}
+                         for i in ids]
+                masks = {m: torch.stack([mask_to_logits(m, g[m], feats[k]) for g in given]) for m in ("img", "pts")}
+                prompts = [ObjectPrompt({m: ModalityPrompt(mask=g[m].float()) for m in g}) for g in given]
+                out = model.decode(feats[k], prompts, model.condition(feats[k], [[] for _ in ids]))
                 out.object_score = {m: torch.full_like(v, 10.0) for m, v in out.object_score.items()}
                 return model.encode_memory(feats[k], out, is_prompted=True, masks=masks), masks, out.object_score
 
