@@ -25,6 +25,7 @@ from sam4d_lite import notebook as nb
 from sam4d_lite.cli import choose_car
 from sam4d_lite.evaluate import box_of, corrective_click, first_click, truth
 from sam4d_lite.exercises import check
+from sam4d_lite.mask_transfer import lift_clicks
 from sam4d_lite.metrics import iou
 from sam4d_lite.model import camera_to_model_pixels
 from sam4d_lite.predictor import SAM4DPredictor
@@ -107,11 +108,13 @@ nb.image(strip, "figures/prompts")
 # it refines a dense mask in either modality well (it learns that from the mask carry). So the
 # predictor decodes a frame prompted in one modality again, with the mask it already has moved
 # across by the calibration as the other modality's dense prompt (mask_transfer.py, sam4d-lite's
-# addition; SAM4DPredictor(cross_rounds=3) by default). cross_rounds=0 is the paper's predictor:
-# the decoder alone. Over the test split's objects this takes one LiDAR click's image mIoU from
-# about 30 to about 60 (docs/RESULTS.md); on this one car it may do more or less.
+# addition; SAM4DPredictor(cross_rounds=3) by default). cross_rounds=0 (and the lifted clicks of
+# the next cell off) is the paper's predictor: the decoder alone. Over the test split's objects this
+# takes one LiDAR click's image mIoU from about 30 to about 60 (docs/RESULTS.md); on this one car it
+# may do more or less.
 nb.section("the decoder alone vs the mask moved across")
-paper = SAM4DPredictor(model, device=predictor.device, cross_rounds=0, cross_pickup=False, cross_refine=())
+paper = SAM4DPredictor(model, device=predictor.device, cross_rounds=0, cross_pickup=False, cross_refine=(),
+                       lidar_support=0, lift_clicks=False)
 paper_state = paper.init_state(seq)
 rows = []
 for name in ("image click", "LiDAR click", "image box", "LiDAR BEV box"):
@@ -125,11 +128,39 @@ for name in ("image click", "LiDAR click", "image box", "LiDAR BEV box"):
                  "moved: image %": 100 * iou(moved[0], gts["img"]), "moved: LiDAR %": 100 * iou(moved[1], gts["pts"])})
 nb.print_table(rows, fmt=".1f")
 
+# %% An image click is a ray. The prompt fields carry an image click into the LiDAR as every point
+# that projects near it: the car, the wall behind it, the road in front. The LiDAR says which of
+# them the pixel shows: the point nearest the camera among those projecting within one stride-4
+# cell of the click (mask_transfer.lift_clicks). The predictor adds it as a LiDAR click
+# (SAM4DPredictor(lift_clicks=True), the default; one image click on the test split: LiDAR mIoU
+# 47.9 -> 63.3). Look at the yellow point in the 3D view: it sits on the car's surface.
+nb.section("an image click lifted into the LiDAR")
+frame = predictor.frame_features(state, 0)
+S, (H, W) = frame.camera.image_size, frame.camera.orig_hw
+uv_model = camera_to_model_pixels(torch.tensor(img_click, dtype=torch.float32), S / W, S / H)
+xyz, which = lift_clicks(uv_model, frame)
+if len(which):
+    k = int(torch.argmin((frame.points - xyz[0]).norm(dim=1)))
+    print(f"the click lifts to LiDAR point {k} at {xyz[0].numpy().round(2)} m, "
+          f"{'on the car' if fr.point_instance[k] == car else 'not on the car'}")
+    rr.log("world/ego/lifted_click", rr.Points3D(xyz.numpy(), radii=0.4, colors=[255, 255, 0]), static=True)
+else:
+    print("no LiDAR point projects near the click: nothing to lift")
+flat = SAM4DPredictor(model, device=predictor.device, lift_clicks=False)
+flat_state = flat.init_state(seq)
+_, ids, out = flat.add_new_points_or_box(flat_state, 0, car, **prompts["image click"][0])
+lifted = results["image click"]
+nb.print_table([{"image click": "as a ray", "image %": 100 * iou(out["img"][0].numpy() > 0, gts["img"]),
+                 "LiDAR %": 100 * iou(out["pts"][0].numpy() > 0, gts["pts"])},
+                {"image click": "lifted", "image %": 100 * iou(lifted[0], gts["img"]),
+                 "LiDAR %": 100 * iou(lifted[1], gts["pts"])}], fmt=".1f")
+
 # %% Inside the decoder: tokens and candidates. Here is one image click encoded by hand. The sparse
 # prompt tokens are [the click (UMPE + "positive" + "image" embeddings), the LiDAR placeholder].
 # A single click is ambiguous (the wheel, the car, the row of parked cars?), so, as SAM, the
 # decoder returns 3 candidate masks with a predicted IoU each and the predictor keeps the best;
-# with more prompts it uses one output. Each candidate comes in both modalities from the same
+# with more prompts it uses one output (a lifted image click makes two: the predictor's image click
+# above used one output). Each candidate comes in both modalities from the same
 # mask token. A well-trained decoder's predicted IoU tracks the actual one.
 nb.section("inside the decoder")
 frame = predictor.frame_features(state, 0)
