@@ -19,6 +19,11 @@
    the raw masks (the object score not applied) and the share of objects scored present. A memory
    that tracks has ``bank`` near ``carry`` and ``own`` near 1; a new memory rule or training recipe
    (notebook 09) can be read off here.
+4. ``carry_ceiling``: the mask carry alone, per warp of ``mask_carry.WARPS`` (``SAM4DConfig.carry_warp``).
+   Each object's true masks on frame t-1, as the predictor stores a given mask (``mask_to_logits``), are
+   carried onto frame t and brought to the camera's resolution as the predictor's output is; mean IoU
+   with the true masks of frame t, per class. It bounds what a tracked frame starts from; a new carry
+   rule can be read off here before any decoder sees it.
 """
 
 from __future__ import annotations
@@ -108,6 +113,7 @@ def main(argv=None) -> dict:
             n += len(ids)
     memory_only = _memory_only(model, seqs, S)
     res = {"checkpoint": str(a.checkpoint or "shipped"), "stride4_ceiling": ceiling, "memory_only": memory_only,
+           "carry_ceiling": _carry_ceiling(model, seqs, S),
            "redecode": {"objects": n, "image_iou_per_pass": np.round(hist["img"] / max(n, 1), 3).tolist(),
                         "lidar_iou_per_pass": np.round(hist["pts"] / max(n, 1), 3).tolist(),
                         "image_centroid_dy_px_per_pass": np.round(dy / max(n, 1), 2).tolist()}}
@@ -162,6 +168,50 @@ def _memory_only(model, seqs, S: int, t: int = 3) -> dict:
     names = ("image_iou", "lidar_iou", "image_present", "lidar_present")
     return {"objects": n, "frame": t,
             **{k: dict(zip(names, np.round(v / max(n, 1), 3).tolist())) for k, v in sums.items()}}
+
+
+def _carry_ceiling(model, seqs, S: int) -> dict:
+    """Section 4 of the module docstring."""
+    from sam4d_lite import evaluate as E
+    from sam4d_lite.mask_carry import WARPS
+    from sam4d_lite.metrics import iou
+    from sam4d_lite.model import FrameInput, mask_to_logits
+
+    was = model.config.carry_warp
+    vals = {w: {} for w in WARPS}
+    try:
+        with torch.inference_mode():
+            for s in seqs:
+                names = {c.id: c.name for c in s.classes}
+                cls = {i.id: names[i.class_id] for i in s.instances}
+                ids = [o.obj_id for o in E.select_objects(s, "FRONT")]
+                feats = [model.encode_frame(FrameInput.from_sequence(s, t), image_size=S) for t in range(len(s.frames))]
+                for t in range(1, len(s.frames)):
+                    prev, cur = s.frames[t - 1], s.frames[t]
+                    keep = [i for i in ids if (prev.instance_maps["FRONT"] == i).sum() >= 20
+                            and (cur.instance_maps["FRONT"] == i).sum() >= 20]
+                    if not keep:
+                        continue
+                    masks = {"img": torch.stack([mask_to_logits("img", _area(prev.instance_maps["FRONT"] == i, S), feats[t - 1])
+                                                 for i in keep]),
+                             "pts": torch.stack([mask_to_logits("pts", torch.tensor(prev.point_instance == i), feats[t - 1])
+                                                 for i in keep])}
+                    scores = {m: torch.full((len(keep),), 10.0) for m in masks}
+                    for w in WARPS:
+                        model.config.carry_warp = w
+                        carried = model.carry_prompts(feats[t - 1], masks, scores, feats[t])
+                        prob = torch.stack([c.by_modality["img"].mask for c in carried]).clamp(1e-4, 1 - 1e-4)
+                        up = model.upsample_image_logits(torch.logit(prob), feats[t]).numpy() > 0
+                        for b, i in enumerate(keep):
+                            vals[w].setdefault(cls[i], []).append(iou(up[b], cur.instance_maps["FRONT"] == i))
+    finally:
+        model.config.carry_warp = was
+    out = {}
+    for w, per in vals.items():
+        every = [v for vs in per.values() for v in vs]
+        out[w] = {"mean_iou": round(float(np.mean(every)), 3) if every else None, "n": len(every),
+                  **{c: round(float(np.mean(v)), 3) for c, v in sorted(per.items())}}
+    return out
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ import numpy as np
 import torch
 
 from .metrics import StreamScores, iou
+from .mask_carry import WARPS
 from .predictor import CARRY_BLEND, CROSS_REFINE, CROSS_ROUNDS, LIDAR_SUPPORT
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
@@ -764,16 +765,19 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
             for s in tqdm(sp.seeds[: max_sequences or 8], desc=f"generating {sp.name} split", disable=not progress)]
 
 
-def build_predictor(checkpoint: str | None, variant: str, device: str, **predictor_kwargs):
+def build_predictor(checkpoint: str | None, variant: str, device: str, carry_warp: str | None = None,
+                    **predictor_kwargs):
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
     (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``carry_blend``,
-    ``lidar_support``, ``lift_clicks``, ``image_size``)."""
+    ``lidar_support``, ``lift_clicks``, ``image_size``); ``carry_warp`` overrides the config's."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
 
     ckpt = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT)
     cfg = config_from_dict(ckpt["config"])
+    if carry_warp is not None:  # how the image carry moves: a test-time choice, the weights do not depend on it
+        cfg.carry_warp = carry_warp
     if variant == "no-ego":  # the same weights with ego-motion switched off (Table 6 ablation at test time)
         cfg.use_ego_motion = False
     model = SAM4DLite(cfg)
@@ -787,7 +791,7 @@ def _predictor(args, checkpoint: str | None, variant: str):
                            cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
                            cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
                            lidar_support=args.lidar_support, lift_clicks=not args.no_lift_clicks,
-                           image_size=args.image_size)
+                           image_size=args.image_size, carry_warp=args.carry_warp)
 
 
 def evaluate(args) -> dict:
@@ -856,6 +860,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--lidar-support", type=float, default=LIDAR_SUPPORT, metavar="W",
                    help="share of the LiDAR's say (its mask, cell by cell) added to a tracked frame's image logits "
                         f"(default {LIDAR_SUPPORT}; 0: none)")
+    p.add_argument("--carry-warp", default=None, choices=WARPS,
+                   help="how the image carry moves: the optical flow, or for an object whose LiDAR points stand "
+                        "still the ego-motion (default: the checkpoint's config, 'flow')")
     p.add_argument("--no-lift-clicks", action="store_true",
                    help="do not add an image click's LiDAR point as a LiDAR click (the paper's predictor)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,

@@ -42,8 +42,9 @@ import itertools
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
-from .geometry import relative_pose, transform_points
+from .geometry import lift, project, relative_pose, transform_points
 from .prompts import ModalityPrompt, ObjectPrompt
 
 CARRY_VOXEL = 0.5  # metres: LiDAR rescans a surface a few tens of cm away from its last samples
@@ -51,6 +52,7 @@ CARRY_MIN_PROB = 1e-4  # previous point probabilities up to this carry nothing (
 # DIS's medium preset: on the val split's objects, their true previous masks moved by it overlap the
 # current ones at mean IoU 0.70 (fast preset 0.67, Farneback 0.70 at twice the time; unmoved 0.66).
 FLOW_PRESET = cv2.DISOPTICAL_FLOW_PRESET_MEDIUM
+WARPS = ("flow", "still")  # how the image carry moves (carry_prompts' `warp`)
 
 _OFFSETS = torch.tensor(list(itertools.product((-1, 0, 1), repeat=3)), dtype=torch.long)
 
@@ -141,20 +143,110 @@ def warp_by_flow(probs: torch.Tensor, flow: torch.Tensor, image_size: int) -> to
                                            padding_mode="zeros", align_corners=False)[:, 0]
 
 
+# ---------------------------------------------------------------------- the ego-motion warp
+# A still object's image motion between two frames follows from the ego-motion and its depths
+# alone, where the flow (patch-based, smoothed) tears thin objects apart. Carrying the true previous
+# masks of the dev split's objects at the camera's resolution (1128 object-frames), lamp posts
+# overlap the current masks at mean IoU 0.57 moved by the flow and 0.78 by the ego-motion warp; cars
+# 0.89 and 0.83 (most of them move). ``carry_prompts(warp="still")`` moves an object by the
+# ego-motion when its LiDAR points say it stands still (``stands_still``): posts 0.78, cars 0.88,
+# all 0.820 -> 0.858 at that resolution. Through the predictor's stride-4 masks the gain mostly goes
+# (bench/decoder_diagnostics.py ``carry_ceiling``, test: posts 0.66 -> 0.68, and walking pedestrians,
+# 0.14 m a frame, pass for still: 0.73 -> 0.56), and end to end it is within the noise (semi mask /
+# box, image / LiDAR mIoU: dev 62.0 / 74.4, 55.7 / 62.8 -> 62.5 / 74.2, 55.1 / 61.4; val 67.1 / 69.3,
+# 61.7 / 61.4 -> 66.3 / 70.0, 60.8 / 61.6): a post is under a stride-4 cell wide, and the decoder
+# thins what the carry keeps. So the flow stays the default (``SAM4DConfig.carry_warp``); the warp
+# is here for a finer output stride, where it should pay. A photometric choice (the warp under
+# which the object's pixels look alike in both images) reached 0.865 with true camera-resolution
+# masks, but with the model's stride-4 masks, twice a post's width, the background in them decides.
+STILL_DIST = 0.2  # metres: median distance of the moved points to the current scan for "still"
+STILL_MIN_POINTS = 3  # LiDAR points of the object, in front of the camera, for the ego-motion warp
+_STILL_SAMPLE = 256  # points of the object the still test and the depth fill look at (an even subsample)
+
+
+def _subsample(x: torch.Tensor, k: int) -> torch.Tensor:
+    return x if len(x) <= k else x[torch.linspace(0, len(x) - 1, k, device=x.device).long()]
+
+
+def stands_still(moved: torch.Tensor, points: torch.Tensor, dist: float = STILL_DIST) -> bool:
+    """Whether an object's previous points ``moved`` (n, 3) into the current LiDAR frame by the
+    ego-motion lie on the current scan ``points`` (N, 3): median nearest-neighbour distance below
+    ``dist``. The scan resamples a still surface a few centimetres away (dev lamp posts: median
+    0.06 m); a car driving at 10 m/s is 1 m away a frame later (dev cars: median 0.31 m)."""
+    if len(moved) == 0 or len(points) == 0:
+        return False
+    m = _subsample(moved.double(), _STILL_SAMPLE)
+    near = points.double()
+    lo, hi = m.min(0).values - 1.0, m.max(0).values + 1.0  # only the scan around the object
+    near = near[((near >= lo) & (near <= hi)).all(1)]
+    if len(near) == 0:
+        return False
+    return bool(torch.cdist(m, near).min(1).values.median() < dist)
+
+
+def ego_sources(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, camera_to_lidar: torch.Tensor,
+                T_prev_from_t: torch.Tensor) -> torch.Tensor:
+    """Where the current image's pixels ``uv`` (P, 2; pixel centres at integers, as ``project``)
+    were in the previous image, if what they show stands still at camera z-depths ``depth`` (P,):
+    lifted (Eq. 2), moved by the ego-motion ``T_prev_from_t`` (LiDAR frames) and projected again.
+    (P, 2) float64."""
+    X = lift(uv.double(), depth.double(), K, camera_to_lidar)
+    return project(transform_points(T_prev_from_t.double(), X), K, camera_to_lidar)[0]
+
+
+def warp_still(probs: torch.Tensor, flowed: torch.Tensor, prev_pts_probs: torch.Tensor, prev_points: torch.Tensor,
+               points: torch.Tensor, T_t_from_prev: torch.Tensor, K: torch.Tensor, camera_to_lidar: torch.Tensor,
+               image_size: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per object, the previous stride-4 probabilities ``probs`` (B, h, w) moved by the ego-motion
+    where the object stands still (``stands_still``: its previous points, ``prev_pts_probs`` (B, N')
+    > 0.5 of ``prev_points``, moved by ``T_t_from_prev`` onto the current scan ``points``), else
+    the flow's ``flowed`` (``warp_by_flow``). Each cell's depth is that of the moved point
+    projecting nearest to it; an object with fewer than ``STILL_MIN_POINTS`` points in front of
+    the camera keeps the flow. Returns the carried probabilities (B, h, w) and which objects took
+    the ego-motion (B,) bool."""
+    B, h, w = probs.shape
+    S = float(image_size)
+    out, still = flowed.clone(), torch.zeros(B, dtype=torch.bool)
+    T = T_t_from_prev.double()
+    moved_all = transform_points(T, prev_points.double())
+    uv_all, z_all = project(moved_all, K.double(), camera_to_lidar.double())
+    ys, xs = torch.meshgrid(torch.arange(h, dtype=torch.float64), torch.arange(w, dtype=torch.float64), indexing="ij")
+    cells = torch.stack([(xs + 0.5) * (S / w) - 0.5, (ys + 0.5) * (S / h) - 0.5], -1).reshape(-1, 2)
+    T_prev_t = torch.linalg.inv(T)
+    for b in range(B):
+        mine = prev_pts_probs[b] > 0.5
+        front = mine & (z_all > 0)
+        if int(front.sum()) < STILL_MIN_POINTS or not stands_still(moved_all[mine], points):
+            continue
+        uv, z = _subsample(uv_all[front], _STILL_SAMPLE), _subsample(z_all[front], _STILL_SAMPLE)
+        depth = z[torch.cdist(cells, uv).argmin(1)]
+        src = ego_sources(cells, depth, K, camera_to_lidar, T_prev_t).reshape(h, w, 2)
+        g = ((src + 0.5) / S * 2 - 1).to(probs)
+        out[b] = F.grid_sample(probs[b][None, None], g[None], mode="bilinear", padding_mode="zeros",
+                               align_corners=False)[0, 0]
+        still[b] = True
+    return out, still
+
+
 def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, torch.Tensor],
                   prev_points: torch.Tensor, prev_pose: torch.Tensor, points: torch.Tensor, pose: torch.Tensor,
                   use_ego_motion: bool = True, flow: torch.Tensor | None = None,
-                  image_size: int | None = None) -> list[ObjectPrompt]:
+                  image_size: int | None = None, warp: str = "flow",
+                  camera: tuple[torch.Tensor, torch.Tensor] | None = None) -> list[ObjectPrompt]:
     """Dense prompts for B objects on the current frame from their previous-frame outputs.
 
     ``prev_masks[m]``: logits, (B, 4h, 4w) image or (B, N') points; ``prev_scores[m]`` (B,) object
     score logits; poses are the frames' ``lidar_to_world``. ``flow`` (S, S, 2, ``image_flow``) of
     the model image (``image_size`` = S pixels square) moves the image masks; without it they stay
-    in place. Returns one ``ObjectPrompt`` per object holding a probability mask
-    for every modality in ``prev_masks``.
+    in place. ``warp="still"`` moves the objects that stand still by the ego-motion instead
+    (``warp_still``); it needs the flow, ``camera`` (K in model pixels, camera_to_lidar), the LiDAR
+    and the ego-motion; without them it is the flow. Returns one ``ObjectPrompt`` per object
+    holding a probability mask for every modality in ``prev_masks``.
     """
     if flow is not None and image_size is None:
         raise ValueError("carry_prompts: `image_size` (the model image's side) is needed with `flow`")
+    if warp not in WARPS:
+        raise ValueError(f"carry_prompts: `warp` must be one of {WARPS}, got {warp!r}")
     probs = {m: torch.sigmoid(lg.detach().float()) * (prev_scores[m].detach() > 0).float().view(-1, *[1] * (lg.ndim - 1))
              for m, lg in prev_masks.items()}
     per_mod = {}
@@ -164,5 +256,8 @@ def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, to
         per_mod["pts"] = carry_points(prev_points, probs["pts"], T, points)
     if "img" in probs:
         per_mod["img"] = probs["img"] if flow is None else warp_by_flow(probs["img"], flow, image_size)
+        if warp == "still" and flow is not None and camera is not None and "pts" in probs and use_ego_motion:
+            per_mod["img"] = warp_still(probs["img"], per_mod["img"], probs["pts"], prev_points, points,
+                                        relative_pose(pose, prev_pose), *camera, image_size)[0]
     B = next(iter(per_mod.values())).shape[0] if per_mod else 0
     return [ObjectPrompt({m: ModalityPrompt(mask=p[b]) for m, p in per_mod.items()}) for b in range(B)]

@@ -79,6 +79,9 @@ class SAM4DConfig:
     use_ego_motion: bool = True
     prompt_fields: bool = True  # our addition for from-scratch CPU training, see prompt_fields.py
     carry_masks: bool = True  # our addition: previous masks as the dense prompt when tracking, see mask_carry.py
+    # How the image carry moves: "flow", or "still" (the ego-motion for an object whose LiDAR points
+    # stand still, the flow for the others; mask_carry.warp_still, which says why "flow" stays).
+    carry_warp: str = "flow"
     # Our addition: output image masks upsampled to the camera along its edges (guided_upsampling.py);
     # radius 0 is bilinear, as SAM2. Radius and ridge chosen on the val split.
     guided_radius: int = 3
@@ -98,6 +101,8 @@ class SAM4DConfig:
             raise ValueError(f"image_size must be a multiple of 16, got {self.image_size}")
         if self.test_image_size < 0 or self.test_image_size % 16:
             raise ValueError(f"test_image_size must be 0 or a multiple of 16, got {self.test_image_size}")
+        if self.carry_warp not in mask_carry.WARPS:
+            raise ValueError(f"carry_warp must be one of {mask_carry.WARPS}, got {self.carry_warp!r}")
         self.point_range = tuple(tuple(float(v) for v in r) for r in self.point_range)
 
     @classmethod
@@ -396,7 +401,9 @@ class SAM4DLite(nn.Module):
         return mask_carry.carry_prompts({m: prev_masks[m] for m in self.modalities}, prev_scores, prev.points,
                                         prev.lidar_to_world, frame.points, frame.lidar_to_world,
                                         use_ego_motion=self.config.use_ego_motion, flow=flow,
-                                        image_size=frame.camera.image_size if frame.camera else None)
+                                        image_size=frame.camera.image_size if frame.camera else None,
+                                        warp=self.config.carry_warp,
+                                        camera=(frame.camera.K, frame.camera.camera_to_lidar) if frame.camera else None)
 
     # ------------------------------------------------------------------------------ helpers
     def upsample_image_logits(self, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:

@@ -23,6 +23,9 @@ def test_decoder_diagnostics_by_definition(capsys):
     for key in ("carry", "bank", "empty", "own"):
         assert all(0 <= v <= 1 for v in mem[key].values()), mem[key]
     assert mem["carry"]["image_iou"] > 0.3 and mem["carry"]["lidar_iou"] > 0.3  # the shipped model tracks by its carry
+    carry = res["carry_ceiling"]
+    assert set(carry) == {"flow", "still"} and carry["flow"]["n"] == carry["still"]["n"] > 0
+    assert all(0 < v["mean_iou"] <= 1 and v["car"] > 0.5 for v in carry.values())  # a car's carry overlaps it
     assert '"stride4_ceiling"' in capsys.readouterr().out
 
 

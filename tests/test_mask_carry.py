@@ -189,3 +189,84 @@ def test_model_carry_follows_the_camera_image():
     assert _iou(carried > 0.5, want) > 0.85 > _iou(torch.sigmoid(logits["img"][0]) > 0.5, want) + 0.2
     off = SAM4DLite(tiny_config(image_size=128, carry_masks=False))
     assert off.encode_frame(FrameInput(0, np.eye(4), pts, image=img, K=K, camera_to_lidar=c2l)).gray is None
+
+
+# ------------------------------------------------------------------------- the ego-motion warp
+_K = torch.tensor([[100.0, 0, 63.5], [0, 100.0, 63.5], [0, 0, 1]], dtype=torch.float64)  # 128 px model image
+_C2L = torch.tensor([[0, 0, 1, 0], [-1, 0, 0, 0], [0, -1, 0, 0], [0, 0, 0, 1]], dtype=torch.float64)
+
+
+def test_ego_sources_finds_where_a_still_point_was():
+    """A point of the current frame, lifted at its own depth and moved by the ego-motion, lands
+    where the previous camera saw it: the direct projection of its previous LiDAR coordinates."""
+    from sam4d_lite.geometry import project
+    from sam4d_lite.mask_carry import ego_sources
+
+    g = torch.Generator().manual_seed(2)
+    X = torch.rand(50, 3, generator=g, dtype=torch.float64) * torch.tensor([20.0, 8, 3]) + torch.tensor([4.0, -4, -1])
+    T_t_prev = _pose(0.05, [1.5, 0.2, 0.0])
+    uv, z = project(X, _K, _C2L)
+    want, _ = project(transform_points(se3_inverse(T_t_prev), X), _K, _C2L)
+    got = ego_sources(uv, z, _K, _C2L, se3_inverse(T_t_prev))
+    assert torch.allclose(got, want, atol=1e-9)
+
+
+def _bar(x: float, y: float, n: int = 40, width: float = 0.1) -> torch.Tensor:
+    """Points on a vertical post (a square section ``width`` wide, 3 m tall) at (x, y) of the world."""
+    zs = torch.linspace(-1.0, 2.0, n, dtype=torch.float64)
+    side = torch.linspace(-width / 2, width / 2, 8, dtype=torch.float64)
+    a, b, c = torch.meshgrid(side, side, zs, indexing="ij")
+    return torch.stack([a.flatten() + x, b.flatten() + y, c.flatten()], 1)
+
+
+def _cells_of(points_lidar: torch.Tensor, h: int = 32, S: int = 128) -> torch.Tensor:
+    """(h, h) stride-S/h cells that any of the points projects into: a rasterised mask."""
+    from sam4d_lite.geometry import project
+
+    uv, z = project(points_lidar, _K, _C2L)
+    c = torch.floor((uv + 0.5) / (S / h)).long()
+    ok = (z > 0) & (c >= 0).all(1) & (c < h).all(1)
+    out = torch.zeros(h, h, dtype=torch.bool)
+    out[c[ok, 1], c[ok, 0]] = True
+    return out
+
+
+def test_stands_still_tells_a_still_object_from_a_moving_one():
+    from sam4d_lite.mask_carry import stands_still
+
+    T_t_prev = _pose(0.1, [2.0, 0.3, 0.0])
+    world = _bar(9.0, 1.0, n=60)
+    prev = world[::2]  # each scan samples the surface elsewhere
+    cur = transform_points(T_t_prev, world[1::2])
+    assert stands_still(transform_points(T_t_prev, prev), cur)
+    driven = transform_points(T_t_prev, world[1::2] + torch.tensor([1.0, 0, 0], dtype=torch.float64))  # 1 m on
+    assert not stands_still(transform_points(T_t_prev, prev), driven)
+    assert not stands_still(torch.zeros(0, 3), cur) and not stands_still(cur, torch.zeros(0, 3))
+
+
+def test_warp_still_moves_a_still_post_by_the_ego_motion_and_leaves_a_moving_one_to_the_flow():
+    """Two posts seen from two ego poses 2 m apart: the still one's carried mask is where its points
+    project now (rasterised independently); the one that moved 1 m keeps the flow's carry."""
+    from sam4d_lite.mask_carry import warp_still
+
+    L_prev, L_cur = _pose(0.0, [0, 0, 0]), _pose(0.08, [2.0, 0.2, 0])
+    T_t_prev = se3_inverse(L_cur) @ L_prev
+    # 0.8 m wide at 10 m: 2 cells, so that a mask cell is in or out, not half of it
+    still_w, moving_w = _bar(10.0, 1.5, width=0.8), _bar(12.0, -2.0, width=0.8)
+    moved_w = moving_w + torch.tensor([1.0, 0.0, 0.0], dtype=torch.float64)
+    ground = torch.stack(torch.meshgrid(torch.linspace(4, 20, 30, dtype=torch.float64),
+                                        torch.linspace(-6, 6, 30, dtype=torch.float64), indexing="ij"), -1).reshape(-1, 2)
+    ground = torch.cat([ground, torch.full((len(ground), 1), -1.5, dtype=torch.float64)], 1)
+    to_prev, to_cur = se3_inverse(L_prev), se3_inverse(L_cur)
+    prev_pts = transform_points(to_prev, torch.cat([still_w, moving_w, ground]))
+    cur_pts = transform_points(to_cur, torch.cat([still_w, moved_w, ground]))
+    n = len(still_w)
+    pts_probs = torch.zeros(2, len(prev_pts))
+    pts_probs[0, :n], pts_probs[1, n: 2 * n] = 1.0, 1.0
+    img = torch.stack([_cells_of(transform_points(to_prev, still_w)), _cells_of(transform_points(to_prev, moving_w))]).float()
+    flowed = img.clone() * 0.9  # what the flow would give: here the previous masks, marked
+    out, still = warp_still(img, flowed, pts_probs, prev_pts.float(), cur_pts.float(), T_t_prev, _K, _C2L, 128)
+    assert still.tolist() == [True, False]
+    assert torch.equal(out[1], flowed[1])
+    want = _cells_of(transform_points(to_cur, still_w))
+    assert _iou(out[0] > 0.5, want) > 0.75 and _iou(img[0] > 0.5, want) < 0.4

@@ -295,6 +295,8 @@ def test_the_predictor_runs_the_model_at_its_test_resolution(seq):
     assert torch.allclose(pred._to_model_pixels(np.array([[u, v]]), state, "points") + 0.5, (at_64 + 0.5) * 1.5)
     with pytest.raises(ValueError, match="test_image_size"):
         tiny_config(test_image_size=90)
+    with pytest.raises(ValueError, match="carry_warp"):
+        tiny_config(carry_warp="optical")
     with pytest.raises(ValueError, match="image_size"):
         SAM4DPredictor(model, image_size=90)
 
