@@ -258,4 +258,18 @@ def my_align_memory(xyz, T_t_from_src):
 
 check("align_memory", my_align_memory)
 
+# %% Exercise 3: where a still pixel was. The mask carry can move a still object's image mask by the
+# ego-motion instead of the optical flow (`SAM4DConfig(carry_warp="still")`, `mask_carry.py`).
+# Complete `my_ego_sources(uv, depth, K, camera_to_lidar, T_prev_from_t)`: current-image pixels
+# (N, 2) at camera z-depths (N,) that show something standing still -> their pixels (N, 2) in the
+# previous image. Lift them (Eq. 2), move them by the ego-motion T_prev_from_t (4, 4, current LiDAR
+# frame -> previous one), project them again (the camera moved with the car: same K and extrinsics).
+
+
+def my_ego_sources(uv, depth, K, camera_to_lidar, T_prev_from_t):
+    raise NotImplementedError
+
+
+check("ego_sources", my_ego_sources)
+
 nb.finish(args)

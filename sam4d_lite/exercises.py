@@ -391,6 +391,7 @@ def _register_all() -> None:
     from . import geometry, metrics, sparse, train, umpe
     from .geometry import lift, project, relative_pose
     from .guided_upsampling import box_mean
+    from .mask_carry import ego_sources
     from .mcma import align_memory as _align_memory
     from .memory import MemoryBank, MemoryEntry
     from .model import camera_to_model_pixels
@@ -730,6 +731,42 @@ def _register_all() -> None:
                 ),
                 (lambda xyz, T: xyz.double() @ T[:3, :3] + T[:3, 3], "rotate with R (x @ R.T), not R^T"),
                 (lambda xyz, T: xyz.double() @ T[:3, :3].T, "the translation T[:3, 3] is missing"),
+            ),
+        )
+    )
+
+    def ego_inputs(rng, trial):
+        K, c2l = _intrinsics(rng), _camera_to_lidar(rng)
+        n = 3 if trial == 0 else int(rng.integers(5, 200))
+        uv = torch.from_numpy(np.stack([rng.uniform(0, 255, n), rng.uniform(0, 191, n)], 1))
+        depth = torch.from_numpy(rng.uniform(3, 60, n))
+        # one frame's ego-motion: a few degrees of yaw and up to 2 m, so the points stay in view
+        a = rng.uniform(-0.1, 0.1)
+        T = np.eye(4)
+        T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+        T[:3, 3] = rng.uniform(-2, 2, 3) * [1, 1, 0.1]
+        return (uv, depth, torch.from_numpy(K), torch.from_numpy(c2l), torch.from_numpy(T)), {}
+
+    register(
+        Exercise(
+            "ego_sources",
+            ego_sources,
+            ego_inputs,
+            notebook="04_mcma",
+            rtol=1e-6,
+            atol=1e-5,
+            summary="ego_sources(uv (N,2), depth (N,), K, camera_to_lidar, T_prev_from_t) -> (N,2): where pixels "
+            "of the current image that show something still were in the previous image",
+            mistakes=(
+                (
+                    lambda uv, d, K, c2l, T: ego_sources(uv, d, K, c2l, geometry.se3_inverse(T)),
+                    "the ego-motion is applied inverted: T_prev_from_t moves current LiDAR points into the "
+                    "previous frame; use it as given",
+                ),
+                (
+                    lambda uv, d, K, c2l, T: ego_sources(uv, torch.ones_like(d), K, c2l, T),
+                    "lift each pixel at its own depth: the ray K^-1 [u, v, 1] is the point at depth 1",
+                ),
             ),
         )
     )

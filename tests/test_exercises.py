@@ -26,6 +26,7 @@ def test_the_notebooks_exercises_are_registered():
         "lift",
         "relative_pose",
         "align_memory",
+        "ego_sources",
         "model_pixels",
         "box_mean",
         "focal_loss",
