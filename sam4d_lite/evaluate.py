@@ -24,14 +24,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .metrics import StreamScores, iou
 from .mask_carry import WARPS
+from .metrics import StreamScores, iou
 from .predictor import CARRY_BLEND, CROSS_REFINE, CROSS_ROUNDS, LIDAR_SUPPORT
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
@@ -89,8 +89,6 @@ def within_lidar_range(seq, point_range):
     by default the LiDAR truth is scored where the model can see (``--lidar-scope model``), and
     objects are selected by their points in that range. ``--lidar-scope sensor`` scores every point.
     """
-    from dataclasses import replace
-
     lo = np.array([r[0] for r in point_range], np.float32)
     hi = np.array([r[1] for r in point_range], np.float32)
     frames = []
@@ -777,7 +775,7 @@ def build_predictor(checkpoint: str | None, variant: str, device: str, carry_war
     ckpt = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT)
     cfg = config_from_dict(ckpt["config"])
     if carry_warp is not None:  # how the image carry moves: a test-time choice, the weights do not depend on it
-        cfg.carry_warp = carry_warp
+        cfg = replace(cfg, carry_warp=carry_warp)  # checked as the config checks it
     if variant == "no-ego":  # the same weights with ego-motion switched off (Table 6 ablation at test time)
         cfg.use_ego_motion = False
     model = SAM4DLite(cfg)
