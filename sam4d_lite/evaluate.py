@@ -767,7 +767,7 @@ def build_predictor(checkpoint: str | None, variant: str, device: str, carry_war
                     **predictor_kwargs):
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
     (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``carry_blend``,
-    ``lidar_support``, ``lift_clicks``, ``image_size``); ``carry_warp`` overrides the config's."""
+    ``lidar_support``, ``lift_clicks``, ``still_geometry``, ``image_size``); ``carry_warp`` overrides the config's."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
@@ -789,7 +789,7 @@ def _predictor(args, checkpoint: str | None, variant: str):
                            cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
                            cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
                            lidar_support=args.lidar_support, lift_clicks=not args.no_lift_clicks,
-                           image_size=args.image_size, carry_warp=args.carry_warp)
+                           still_geometry=args.still_geometry, image_size=args.image_size, carry_warp=args.carry_warp)
 
 
 def evaluate(args) -> dict:
@@ -861,6 +861,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--carry-warp", default=None, choices=WARPS,
                    help="how the image carry moves: the optical flow, or for an object whose LiDAR points stand "
                         "still the ego-motion (default: the checkpoint's config, 'flow')")
+    p.add_argument("--still-geometry", action="store_true",
+                   help="add to a still object's returned image mask its given image mask prompt, moved by the "
+                        "ego-motion (SAM4DPredictor(still_geometry=True); off by default this round)")
     p.add_argument("--no-lift-clicks", action="store_true",
                    help="do not add an image click's LiDAR point as a LiDAR click (the paper's predictor)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,

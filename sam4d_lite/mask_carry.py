@@ -228,6 +228,52 @@ def warp_still(probs: torch.Tensor, flowed: torch.Tensor, prev_pts_probs: torch.
     return out, still
 
 
+# A still object's given mask, moved by the ego-motion straight from its prompted frame (no frame
+# by frame accumulation, and at the camera's resolution, where a post is still a post). Prototype on
+# dev (semi first-frame mask, per-object image IoU, the moved mask added to the predictor's output):
+# posts 0.215 -> 0.497, cars 0.740 -> 0.740 (replacing the output instead: posts 0.652, cars 0.671).
+# SAM4DPredictor(still_geometry=True), semi first-frame mask, image / LiDAR mIoU: dev 62.0 / 74.4 ->
+# 67.0 / 74.4, val 67.1 / 69.3 -> 68.9 / 69.3.
+STILL_OCCLUSION = 1.0  # metres: a current LiDAR point this far in front of the object's plane hides it
+
+
+def still_mask(mask: np.ndarray, points: torch.Tensor, pose0: torch.Tensor, pose: torch.Tensor, scan: torch.Tensor,
+               K: torch.Tensor, camera_to_lidar: torch.Tensor) -> torch.Tensor | None:
+    """The (H, W) camera-resolution ``mask`` of a still object on its prompted frame, moved onto the
+    current frame by the ego-motion alone; None unless the object stands still.
+
+    ``points`` (n, 3): the object's LiDAR points on the prompted frame (its LiDAR frame there);
+    ``pose0``, ``pose``: the two frames' ``lidar_to_world``; ``scan`` (N, 3) the current LiDAR
+    points; ``K`` (camera pixels) and ``camera_to_lidar`` the camera's. The points, moved into the
+    current frame, must lie on the current scan (``stands_still``); the mask is then warped as a
+    plane facing the camera at their median camera z-depth (a post's depth is the same from foot to
+    top, a parked car's within a few tens of per cent), and cleared where a current LiDAR point
+    projects more than ``STILL_OCCLUSION`` in front of that plane: something passing before it.
+    Returns a bool tensor, or None (moving, fewer than ``STILL_MIN_POINTS`` points in front).
+    """
+    H, W = mask.shape
+    T = relative_pose(pose, pose0).double()  # prompted frame -> current frame
+    moved = transform_points(T, points.double())
+    _, z = project(moved, K.double(), camera_to_lidar.double())
+    z = z[z > 0]
+    if len(z) < STILL_MIN_POINTS or not stands_still(moved, scan):
+        return None
+    d = float(z.median())
+    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
+    src = ego_sources(torch.stack([xs, ys], -1).reshape(-1, 2), torch.full((H * W,), d, dtype=torch.float64), K,
+                      camera_to_lidar, torch.linalg.inv(T))
+    g = ((src + 0.5) / torch.tensor([W, H], dtype=torch.float64) * 2 - 1).float().reshape(1, H, W, 2)
+    warped = F.grid_sample(torch.as_tensor(np.asarray(mask), dtype=torch.float32)[None, None], g,
+                           mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0] > 0.5
+    uv, zs = project(scan.double(), K.double(), camera_to_lidar.double())
+    u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
+    front = (zs > 0) & (zs < d - STILL_OCCLUSION) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    hidden = torch.zeros(1, 1, H, W)
+    hidden[0, 0, v[front], u[front]] = 1.0
+    hidden = F.max_pool2d(hidden, 3, stride=1, padding=1)[0, 0] > 0  # a point hides its 3x3 pixels
+    return warped & ~hidden
+
+
 def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, torch.Tensor],
                   prev_points: torch.Tensor, prev_pose: torch.Tensor, points: torch.Tensor, pose: torch.Tensor,
                   use_ego_motion: bool = True, flow: torch.Tensor | None = None,

@@ -29,6 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
+from .mask_carry import still_mask
 from .mask_transfer import holds_object, holds_objects, lidar_support, lift_clicks, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
@@ -72,6 +73,7 @@ CARRY_PROB_CLAMP = 1e-3  # carried probabilities as logits: within +-6.9
 # The same rule the other way (the image's say, through image_to_lidar, at 0.3 on the LiDAR logits)
 # lowered the LiDAR on dev (62.2 / 74.1, 54.8 / 60.0 with both): the image masks drift more.
 LIDAR_SUPPORT = 0.5
+STILL_LOGIT = 5.0  # what a still object's moved mask gives its returned logits (SAM4DPredictor still_geometry)
 
 
 @dataclass
@@ -92,6 +94,10 @@ class ObjectState:
     bank: MemoryBank
     prompts: dict[int, ObjectPrompt] = field(default_factory=dict)
     results: dict[int, FrameResult] = field(default_factory=dict)
+    given_img: dict[int, torch.Tensor] = field(default_factory=dict)  # image mask prompts, camera resolution
+    # still_geometry: (frame, given camera-resolution image mask, LiDAR points of the object there) of
+    # its latest frame prompted with an image mask
+    anchor: tuple[int, torch.Tensor, torch.Tensor] | None = None
 
     def first_prompted(self) -> int | None:
         return min(self.prompts) if self.prompts else None
@@ -179,6 +185,15 @@ class SAM4DPredictor:
         fields carry an image click into the LiDAR as a ray (every point projecting near it); the
         lifted click says which depth. With it, a single image click is two clicks and is decoded
         with one output, not SAM's three candidates.
+      still_geometry: an object given an image mask prompt that stands still (its LiDAR points on
+        that frame, moved by the ego-motion, lie on the current scan) gets the given mask, moved by
+        the ego-motion alone at the camera's resolution, added to its returned image mask, less what
+        a LiDAR point in front hides (``mask_carry.still_mask``; our addition, False is the decoder's
+        output). The returned masks only: what is tracked, carried and remembered stays the decoder's.
+        The decoder thins posts narrower than its stride-4 cells within a frame or two; the ego-motion
+        keeps a still post whole. Only given masks: the decoder's own mask of a box- or click-prompted
+        frame, moved so, lowered the box row (val 61.7 -> 60.8). ``mask_carry.STILL_OCCLUSION`` has
+        the measurements.
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
@@ -190,7 +205,8 @@ class SAM4DPredictor:
     def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
                  non_overlap: bool | str = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
                  cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
-                 lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, image_size: int | None = None):
+                 lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, still_geometry: bool = False,
+                 image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -213,6 +229,9 @@ class SAM4DPredictor:
         if isinstance(lidar_support, bool) or not isinstance(lidar_support, (int, float)) or not lidar_support >= 0:
             raise ValueError(f"lidar_support must be a share >= 0, got {lidar_support!r}")
         self.lidar_support = float(lidar_support) if both else 0.0
+        if not isinstance(still_geometry, (bool, np.bool_)):
+            raise ValueError(f"still_geometry must be a bool, got {still_geometry!r}")
+        self.still_geometry = bool(still_geometry) and both
         self.lift_clicks = bool(lift_clicks) and both
         cfg = model.config
         self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
@@ -343,6 +362,7 @@ class SAM4DPredictor:
             cam = state.sequence.cameras[state.camera]
             if tuple(m.shape) != (cam.height, cam.width):
                 raise ValueError(f"`mask` must be ({cam.height}, {cam.width}) for img, got {tuple(m.shape)}")
+            self._object(state, obj_id).given_img[frame_idx] = m > 0.5
             S = self.image_size
             m = F.interpolate(m[None, None], size=(S, S), mode="bilinear", align_corners=False)[0, 0]
         elif tuple(m.shape) != (len(fr.points),):
@@ -389,7 +409,17 @@ class SAM4DPredictor:
         entry = self.model.encode_memory(frame, out, is_prompted=True, masks=override or None)[0]
         obj.bank.add(entry)
         obj.results[frame_idx] = self._result(out, 0, is_prompted=True)
+        if self.still_geometry and frame_idx in obj.given_img:
+            self._set_anchor(obj, frame_idx, frame)
         return self._frame_outputs(state, frame_idx)
+
+    def _set_anchor(self, obj: ObjectState, frame_idx: int, frame: FrameFeatures) -> None:
+        """``still_geometry``: remember the object's given image mask and its LiDAR points (its LiDAR
+        mask there) on this prompted frame."""
+        res = obj.results[frame_idx]
+        pts = frame.points[(res.logits["pts"].float() > 0).to(frame.points.device)] if res.object_score["pts"] > 0 \
+            else frame.points[:0]
+        obj.anchor = (frame_idx, obj.given_img[frame_idx].cpu(), pts.cpu())
 
     def _decode_prompted(self, frame: FrameFeatures, prompt: ObjectPrompt, call: ObjectPrompt, cond):
         """One decoder pass of a prompted frame on its conditioned tokens ``cond``; a mask prompt is
@@ -475,8 +505,24 @@ class SAM4DPredictor:
                 if m == "img":  # all objects at once: the guided filter's image terms are shared
                     lg = self.model.upsample_image_logits(lg, frame)
                 full[[r for r, _ in rows]] = lg.cpu()
+            if m == "img" and self.still_geometry:
+                self._add_still(state, frame, obj_ids, full)
             out[m] = full
         return frame_idx, obj_ids, out
+
+    def _add_still(self, state: InferenceState, frame: FrameFeatures, obj_ids: list[int], full: torch.Tensor) -> None:
+        """``still_geometry``: each still object's anchored image mask moved onto this frame, added to
+        its camera-resolution logits ``full`` (B, H, W); in place."""
+        cam = state.sequence.cameras[state.camera]
+        K, c2l = torch.as_tensor(np.asarray(cam.K)), torch.as_tensor(np.asarray(cam.camera_to_lidar))
+        for r, oid in enumerate(obj_ids):
+            a = state.objects[oid].anchor
+            if a is None or a[0] == frame.frame_idx or not len(a[2]):
+                continue
+            pose0 = torch.as_tensor(np.asarray(state.sequence.frames[a[0]].lidar_to_world))
+            moved = still_mask(a[1].numpy(), a[2], pose0, frame.lidar_to_world.cpu(), frame.points.cpu(), K, c2l)
+            if moved is not None:
+                full[r][moved] = torch.clamp(full[r][moved], min=STILL_LOGIT)
 
     def _carried(self, state: InferenceState, prev_idx: int, objs: list[ObjectState], frame: FrameFeatures):
         """The previous tracked frame's masks of ``objs`` carried onto ``frame`` (``mask_carry.py``);

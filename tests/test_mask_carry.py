@@ -270,3 +270,44 @@ def test_warp_still_moves_a_still_post_by_the_ego_motion_and_leaves_a_moving_one
     assert torch.equal(out[1], flowed[1])
     want = _cells_of(transform_points(to_cur, still_w))
     assert _iou(out[0] > 0.5, want) > 0.75 and _iou(img[0] > 0.5, want) < 0.4
+
+
+def _raster_px(points_lidar: torch.Tensor, H: int = 128, W: int = 128) -> torch.Tensor:
+    """(H, W) camera pixels that any of the points projects into."""
+    from sam4d_lite.geometry import project
+
+    uv, z = project(points_lidar, _K, _C2L)
+    c = torch.floor(uv + 0.5).long()
+    ok = (z > 0) & (c[:, 0] >= 0) & (c[:, 0] < W) & (c[:, 1] >= 0) & (c[:, 1] < H)
+    out = torch.zeros(H, W, dtype=torch.bool)
+    out[c[ok, 1], c[ok, 0]] = True
+    return out
+
+
+def test_still_mask_moves_a_still_post_by_the_ego_motion_hides_it_behind_a_passer_and_ignores_a_moving_one():
+    """A post (dense surface points) seen from two poses 2 m apart: its prompted-frame mask, moved,
+    is where its points project now (rasterised independently); a box of points between the camera
+    and the post hides the pixels it covers; a post that drove 1 m gives None."""
+    from sam4d_lite.mask_carry import still_mask
+
+    L0, L1 = _pose(0.0, [0, 0, 0]), _pose(0.06, [2.0, 0.2, 0])
+    post = _bar(10.0, 1.5, n=200, width=0.3)
+    ground = torch.stack(torch.meshgrid(torch.linspace(4, 20, 30, dtype=torch.float64),
+                                        torch.linspace(-6, 6, 30, dtype=torch.float64), indexing="ij"), -1).reshape(-1, 2)
+    ground = torch.cat([ground, torch.full((len(ground), 1), -1.5, dtype=torch.float64)], 1)
+    to0, to1 = se3_inverse(L0), se3_inverse(L1)
+    mask0 = _raster_px(transform_points(to0, post)).numpy()
+    pts0 = transform_points(to0, post)
+    scan1 = transform_points(to1, torch.cat([post, ground]))
+    got = still_mask(mask0, pts0, L0, L1, scan1, _K, _C2L)
+    want = _raster_px(transform_points(to1, post))
+    assert got is not None and _iou(got, want) > 0.7 and _iou(torch.from_numpy(mask0), want) < 0.3
+    # a passer 4 m in front of the post, covering its lower half on the current frame
+    eye = transform_points(L1, torch.zeros(1, 3, dtype=torch.float64))[0]
+    foot = post[post[:, 2] < 0.5]
+    passer = eye + (foot - eye) * 0.6  # on the rays from the camera to the post's lower part
+    hidden = still_mask(mask0, pts0, L0, L1, transform_points(to1, torch.cat([post, ground, passer])), _K, _C2L)
+    covered = _raster_px(transform_points(to1, passer))
+    assert hidden is not None and not (hidden & covered).any() and (hidden & ~covered).sum() > 0.5 * (got & ~covered).sum()
+    driven = transform_points(to1, torch.cat([post + torch.tensor([1.0, 0, 0], dtype=torch.float64), ground]))
+    assert still_mask(mask0, pts0, L0, L1, driven, _K, _C2L) is None

@@ -383,3 +383,50 @@ def test_lidar_support_is_checked_and_moves_only_tracked_image_logits(seq, monke
     want = plain[1].logits["img"].float() + 0.5 * mask_transfer.lidar_support(probs, pred.frame_features(state, 1))[0]
     assert not torch.allclose(want, plain[1].logits["img"].float())
     torch.testing.assert_close(supported[1].logits["img"].float(), want, atol=2e-2, rtol=1e-3)  # float16 results
+
+
+def test_still_geometry_adds_a_still_objects_moved_mask_to_the_returned_masks_only(seq):
+    """A still object prompted by its masks on frame 0: with ``still_geometry`` the returned image
+    logits are the plain ones raised to STILL_LOGIT exactly on ``mask_carry.still_mask`` of the given
+    mask; what is tracked (the stored results) does not change."""
+    from sam4d_lite.mask_carry import still_mask
+    from sam4d_lite.predictor import STILL_LOGIT
+
+    with pytest.raises(ValueError, match="still_geometry"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), still_geometry="yes")
+    still = {c.id for c in seq.classes if c.name in ("pole", "building", "vegetation")}
+    f0 = seq.frames[0]
+    cands = [i.id for i in seq.instances if i.class_id in still
+             and (f0.instance_maps["FRONT"] == i.id).sum() >= 20 and (f0.point_instance == i.id).sum() >= 5]
+    cam = seq.cameras["FRONT"]
+    K, c2l = torch.as_tensor(cam.K), torch.as_tensor(cam.camera_to_lidar)
+
+    def moved(oid, t):
+        fr = seq.frames[t]
+        return still_mask(f0.instance_maps["FRONT"] == oid, torch.as_tensor(f0.points[f0.point_instance == oid]),
+                          torch.as_tensor(f0.lidar_to_world), torch.as_tensor(fr.lidar_to_world),
+                          torch.as_tensor(fr.points), K, c2l)
+
+    # The test scene's LiDAR is coarse (256 columns): a still surface is resampled up to ~0.5 m away,
+    # so only some still objects pass for still on some frames. Take one that does.
+    oid = next((o for o in cands if any(moved(o, t) is not None for t in range(1, seq.num_frames))), None)
+    assert oid is not None, "the test scene needs a still object seen by both sensors"
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config())
+    runs = {}
+    for on in (False, True):
+        pred = SAM4DPredictor(model, still_geometry=on)
+        state = pred.init_state(seq)
+        pred.add_new_mask(state, 0, oid, f0.instance_maps["FRONT"] == oid, modality="img")
+        pred.add_new_mask(state, 0, oid, f0.point_instance == oid, modality="pts")
+        runs[on] = ({t: out["img"][0] for t, _, out in pred.propagate_in_video(state)}, state.objects[oid].results)
+    (plain, res_plain), (geo, res_geo) = runs[False], runs[True]
+    changed_somewhere = False
+    for t in range(1, seq.num_frames):
+        for m in ("img", "pts"):
+            assert torch.equal(res_plain[t].logits[m], res_geo[t].logits[m])  # tracking untouched
+        mv = moved(oid, t)
+        want = plain[t] if mv is None else torch.where(mv, plain[t].clamp(min=STILL_LOGIT), plain[t])
+        assert torch.equal(geo[t], want)
+        changed_somewhere |= not torch.equal(geo[t], plain[t])
+    assert changed_somewhere
