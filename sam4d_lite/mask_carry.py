@@ -177,11 +177,16 @@ def stands_still(moved: torch.Tensor, points: torch.Tensor, dist: float = STILL_
         return False
     m = _subsample(moved.double(), _STILL_SAMPLE)
     near = points.double()
-    lo, hi = m.min(0).values - 1.0, m.max(0).values + 1.0  # only the scan around the object
+    # The lower median of the distances is below `dist` iff at least (n + 1) // 2 points have a scan
+    # point within `dist`: only the scan within `dist` of the object's box can decide that.
+    lo, hi = m.min(0).values - dist, m.max(0).values + dist
     near = near[((near >= lo) & (near <= hi)).all(1)]
     if len(near) == 0:
         return False
-    return bool(torch.cdist(m, near).min(1).values.median() < dist)
+    close = torch.zeros(len(m), dtype=torch.bool)
+    for i in range(0, len(near), 4096):  # bounded memory for a large, close object
+        close |= (torch.cdist(m, near[i: i + 4096]) < dist).any(1)
+    return int(close.sum()) >= (len(m) + 1) // 2
 
 
 def ego_sources(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, camera_to_lidar: torch.Tensor,
@@ -259,19 +264,40 @@ def still_mask(mask: np.ndarray, points: torch.Tensor, pose0: torch.Tensor, pose
     if len(z) < STILL_MIN_POINTS or not stands_still(moved, scan):
         return None
     d = float(z.median())
-    ys, xs = torch.meshgrid(torch.arange(H, dtype=torch.float64), torch.arange(W, dtype=torch.float64), indexing="ij")
-    src = ego_sources(torch.stack([xs, ys], -1).reshape(-1, 2), torch.full((H * W,), d, dtype=torch.float64), K,
-                      camera_to_lidar, torch.linalg.inv(T))
-    g = ((src + 0.5) / torch.tensor([W, H], dtype=torch.float64) * 2 - 1).float().reshape(1, H, W, 2)
-    warped = F.grid_sample(torch.as_tensor(np.asarray(mask), dtype=torch.float32)[None, None], g,
-                           mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0] > 0.5
+    T_back = torch.linalg.inv(T)
+    out = torch.zeros(H, W, dtype=torch.bool)
+    m = torch.as_tensor(np.asarray(mask))
+    rows, cols = m.any(1).nonzero()[:, 0], m.any(0).nonzero()[:, 0]
+    if not len(rows):
+        return out
+    # Where the mask can land: the pixels of a coarse grid (every 8th) whose sources fall within 8
+    # pixels of the mask's box, widened by 8 (the warp is smooth); only there at full resolution.
+    step = 8
+    gy, gx = torch.meshgrid(torch.arange(0, H + step, step, dtype=torch.float64).clamp(max=H - 1),
+                            torch.arange(0, W + step, step, dtype=torch.float64).clamp(max=W - 1), indexing="ij")
+    coarse = torch.stack([gx, gy], -1).reshape(-1, 2)
+    src = ego_sources(coarse, torch.full((len(coarse),), d, dtype=torch.float64), K, camera_to_lidar, T_back)
+    near = ((src[:, 0] >= int(cols[0]) - step) & (src[:, 0] <= int(cols[-1]) + step)
+            & (src[:, 1] >= int(rows[0]) - step) & (src[:, 1] <= int(rows[-1]) + step))
+    if not near.any():
+        return out
+    x0, y0 = (coarse[near].min(0).values - step).clamp(min=0).long().tolist()
+    x1, y1 = (coarse[near].max(0).values + step + 1).long().tolist()
+    x1, y1 = min(x1, W), min(y1, H)
+    ys, xs = torch.meshgrid(torch.arange(y0, y1, dtype=torch.float64), torch.arange(x0, x1, dtype=torch.float64),
+                            indexing="ij")
+    src = ego_sources(torch.stack([xs, ys], -1).reshape(-1, 2), torch.full((xs.numel(),), d, dtype=torch.float64), K,
+                      camera_to_lidar, T_back)
+    g = ((src + 0.5) / torch.tensor([W, H], dtype=torch.float64) * 2 - 1).float().reshape(1, y1 - y0, x1 - x0, 2)
+    warped = F.grid_sample(m.float()[None, None], g, mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0] > 0.5
     uv, zs = project(scan.double(), K.double(), camera_to_lidar.double())
     u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
     front = (zs > 0) & (zs < d - STILL_OCCLUSION) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
     hidden = torch.zeros(1, 1, H, W)
     hidden[0, 0, v[front], u[front]] = 1.0
     hidden = F.max_pool2d(hidden, 3, stride=1, padding=1)[0, 0] > 0  # a point hides its 3x3 pixels
-    return warped & ~hidden
+    out[y0:y1, x0:x1] = warped & ~hidden[y0:y1, x0:x1]
+    return out
 
 
 def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, torch.Tensor],

@@ -193,7 +193,7 @@ class SAM4DPredictor:
         The decoder thins posts narrower than its stride-4 cells within a frame or two; the ego-motion
         keeps a still post whole. Only given masks: the decoder's own mask of a box- or click-prompted
         frame, moved so, lowered the box row (val 61.7 -> 60.8). ``mask_carry.STILL_OCCLUSION`` has
-        the measurements.
+        the measurements. Costs ~15 ms per frame and still object (a 2-core CPU, 256 px camera).
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
