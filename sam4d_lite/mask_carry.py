@@ -199,6 +199,15 @@ def ego_sources(uv: torch.Tensor, depth: torch.Tensor, K: torch.Tensor, camera_t
     return project(transform_points(T_prev_from_t.double(), X), K, camera_to_lidar)[0]
 
 
+def _sample_at(img: torch.Tensor, src: torch.Tensor) -> torch.Tensor:
+    """(H, W) map sampled bilinearly at pixel positions ``src`` (h, w, 2; pixel centres at integers,
+    as ``project``; 0 outside): (h, w)."""
+    H, W = img.shape
+    g = ((src + 0.5) / torch.tensor([W, H], dtype=src.dtype, device=src.device) * 2 - 1).to(torch.float32)
+    return F.grid_sample(img.float()[None, None], g[None], mode="bilinear", padding_mode="zeros",
+                         align_corners=False)[0, 0]
+
+
 def warp_still(probs: torch.Tensor, flowed: torch.Tensor, prev_pts_probs: torch.Tensor, prev_points: torch.Tensor,
                points: torch.Tensor, T_t_from_prev: torch.Tensor, K: torch.Tensor, camera_to_lidar: torch.Tensor,
                image_size: int) -> tuple[torch.Tensor, torch.Tensor]:
@@ -226,9 +235,8 @@ def warp_still(probs: torch.Tensor, flowed: torch.Tensor, prev_pts_probs: torch.
         uv, z = _subsample(uv_all[front], _STILL_SAMPLE), _subsample(z_all[front], _STILL_SAMPLE)
         depth = z[torch.cdist(cells, uv).argmin(1)]
         src = ego_sources(cells, depth, K, camera_to_lidar, T_prev_t).reshape(h, w, 2)
-        g = ((src + 0.5) / S * 2 - 1).to(probs)
-        out[b] = F.grid_sample(probs[b][None, None], g[None], mode="bilinear", padding_mode="zeros",
-                               align_corners=False)[0, 0]
+        src = (src + 0.5) * (w / S) - 0.5  # model pixels -> stride-4 cells (centres at integers)
+        out[b] = _sample_at(probs[b], src).to(probs)
         still[b] = True
     return out, still
 
@@ -288,8 +296,7 @@ def still_mask(mask: np.ndarray, points: torch.Tensor, pose0: torch.Tensor, pose
                             indexing="ij")
     src = ego_sources(torch.stack([xs, ys], -1).reshape(-1, 2), torch.full((xs.numel(),), d, dtype=torch.float64), K,
                       camera_to_lidar, T_back)
-    g = ((src + 0.5) / torch.tensor([W, H], dtype=torch.float64) * 2 - 1).float().reshape(1, y1 - y0, x1 - x0, 2)
-    warped = F.grid_sample(m.float()[None, None], g, mode="bilinear", padding_mode="zeros", align_corners=False)[0, 0] > 0.5
+    warped = _sample_at(m, src.reshape(y1 - y0, x1 - x0, 2)) > 0.5
     uv, zs = project(scan.double(), K.double(), camera_to_lidar.double())
     u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
     front = (zs > 0) & (zs < d - STILL_OCCLUSION) & (u >= 0) & (u < W) & (v >= 0) & (v < H)

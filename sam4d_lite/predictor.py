@@ -362,7 +362,8 @@ class SAM4DPredictor:
             cam = state.sequence.cameras[state.camera]
             if tuple(m.shape) != (cam.height, cam.width):
                 raise ValueError(f"`mask` must be ({cam.height}, {cam.width}) for img, got {tuple(m.shape)}")
-            self._object(state, obj_id).given_img[frame_idx] = m > 0.5
+            if self.still_geometry:  # kept only for still_geometry's anchor
+                self._object(state, obj_id).given_img[frame_idx] = m > 0.5
             S = self.image_size
             m = F.interpolate(m[None, None], size=(S, S), mode="bilinear", align_corners=False)[0, 0]
         elif tuple(m.shape) != (len(fr.points),):
