@@ -861,9 +861,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--carry-warp", default=None, choices=WARPS,
                    help="how the image carry moves: the optical flow, or for an object whose LiDAR points stand "
                         "still the ego-motion (default: the checkpoint's config, 'flow')")
-    p.add_argument("--still-geometry", action="store_true",
-                   help="add to a still object's returned image mask its given image mask prompt, moved by the "
-                        "ego-motion (SAM4DPredictor(still_geometry=True); off by default this round)")
+    p.add_argument("--no-still-geometry", dest="still_geometry", action="store_false",
+                   help="do not add to a still object's returned image mask its given image mask prompt, moved by "
+                        "the ego-motion (SAM4DPredictor(still_geometry=False): the decoder's masks)")
     p.add_argument("--no-lift-clicks", action="store_true",
                    help="do not add an image click's LiDAR point as a LiDAR click (the paper's predictor)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,

@@ -307,6 +307,45 @@ def still_mask(mask: np.ndarray, points: torch.Tensor, pose0: torch.Tensor, pose
     return out
 
 
+def mask_points(mask: np.ndarray | torch.Tensor, points: torch.Tensor, K: torch.Tensor,
+                camera_to_lidar: torch.Tensor) -> torch.Tensor:
+    """The LiDAR points (n, 3) that a camera-resolution image ``mask`` (H, W) shows: those projecting
+    into it (nearest pixel; ``K`` in camera pixels), within the depth window of
+    ``mask_transfer.image_to_lidar`` (``DEPTH_BEFORE`` in front of the ``NEAR_QUANTILE`` of their
+    camera depths, ``DEPTH_SPAN`` behind): the ground and the walls seen past a loose mask's edge
+    lie behind the object. Empty when fewer than ``STILL_MIN_POINTS`` project into the mask.
+
+    ``still_geometry``'s anchor when no LiDAR mask is given: the decoder's own LiDAR mask of an
+    object prompted in the image alone is empty for most posts (its cells are too few for the
+    cross-modal transfer), and 6 of dev's 15 posts then had nothing to say they stand still (semi
+    mask, image mIoU, dev 67.0 -> 70.5 with the thin rule, val 68.9 -> 70.3). Only the pixels of
+    the mask itself: taking the points one pixel beside it too (a 2 px post's hits can land there)
+    lowered dev to 69.3; doing so only when the mask's own pixels show too few points gave 70.7,
+    within the noise.
+    """
+    from .mask_transfer import DEPTH_BEFORE, DEPTH_SPAN, NEAR_QUANTILE  # mask_transfer's window, one rule
+
+    m = torch.as_tensor(np.asarray(mask)).bool()
+    H, W = m.shape
+    uv, z = project(points.double(), K.double(), camera_to_lidar.double())
+    u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
+    ok = (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    inside = torch.zeros(len(points), dtype=torch.bool, device=points.device)
+    inside[ok] = m[v[ok], u[ok]].to(points.device)
+    if int(inside.sum()) < STILL_MIN_POINTS:
+        return points[:0]
+    near = float(torch.quantile(z[inside], NEAR_QUANTILE))
+    return points[inside & (z >= near - DEPTH_BEFORE) & (z <= near + DEPTH_SPAN)]
+
+
+def mask_width(mask: np.ndarray | torch.Tensor) -> float:
+    """The median, over the rows a mask (H, W) covers, of its pixels in the row: a post's width in
+    pixels (0 for an empty mask)."""
+    w = torch.as_tensor(np.asarray(mask)).bool().sum(1)
+    w = w[w > 0]
+    return float(w.float().median()) if len(w) else 0.0
+
+
 def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, torch.Tensor],
                   prev_points: torch.Tensor, prev_pose: torch.Tensor, points: torch.Tensor, pose: torch.Tensor,
                   use_ego_motion: bool = True, flow: torch.Tensor | None = None,

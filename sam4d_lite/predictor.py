@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
-from .mask_carry import still_mask
+from .mask_carry import mask_points, mask_width, still_mask
 from .mask_transfer import holds_object, holds_objects, lidar_support, lift_clicks, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
@@ -74,6 +74,12 @@ CARRY_PROB_CLAMP = 1e-3  # carried probabilities as logits: within +-6.9
 # lowered the LiDAR on dev (62.2 / 74.1, 54.8 / 60.0 with both): the image masks drift more.
 LIDAR_SUPPORT = 0.5
 STILL_LOGIT = 5.0  # what a still object's moved mask gives its returned logits (SAM4DPredictor still_geometry)
+# A still object narrower than this many stride-4 cells of the model image (a post) returns its moved
+# mask alone: the decoder's output around a post is what it bled onto. Prototype on dev: posts 0.50
+# added, 0.65 replacing; cars 0.74 added, 0.67 replacing. Semi mask, image mIoU (anchors as now):
+# dev 67.0 -> 70.5 (posts 0.42 -> 0.60), val 68.9 -> 70.3; 6 px instead of 1 cell (3.2 px at 320)
+# also replaced a car half out of view at the image's edge (0.87 -> 0.66) and a cone (0.95 -> 0.91).
+STILL_THIN = 1.0
 
 
 @dataclass
@@ -95,9 +101,9 @@ class ObjectState:
     prompts: dict[int, ObjectPrompt] = field(default_factory=dict)
     results: dict[int, FrameResult] = field(default_factory=dict)
     given_img: dict[int, torch.Tensor] = field(default_factory=dict)  # image mask prompts, camera resolution
-    # still_geometry: (frame, given camera-resolution image mask, LiDAR points of the object there) of
-    # its latest frame prompted with an image mask
-    anchor: tuple[int, torch.Tensor, torch.Tensor] | None = None
+    # still_geometry: (frame, given camera-resolution image mask, LiDAR points of the object there,
+    # whether it is thin) of its latest frame prompted with an image mask
+    anchor: tuple[int, torch.Tensor, torch.Tensor, bool] | None = None
 
     def first_prompted(self) -> int | None:
         return min(self.prompts) if self.prompts else None
@@ -188,8 +194,11 @@ class SAM4DPredictor:
       still_geometry: an object given an image mask prompt that stands still (its LiDAR points on
         that frame, moved by the ego-motion, lie on the current scan) gets the given mask, moved by
         the ego-motion alone at the camera's resolution, added to its returned image mask, less what
-        a LiDAR point in front hides (``mask_carry.still_mask``; our addition, False is the decoder's
-        output). The returned masks only: what is tracked, carried and remembered stays the decoder's.
+        a LiDAR point in front hides (``mask_carry.still_mask``; our addition, on by default; False
+        is the decoder's output). Its LiDAR points: its given LiDAR mask there, else the points its
+        image mask shows (``mask_carry.mask_points``). An object narrower than ``STILL_THIN``
+        stride-4 cells (a post) returns the moved mask alone. The returned masks only: what is
+        tracked, carried and remembered stays the decoder's.
         The decoder thins posts narrower than its stride-4 cells within a frame or two; the ego-motion
         keeps a still post whole. Only given masks: the decoder's own mask of a box- or click-prompted
         frame, moved so, lowered the box row (val 61.7 -> 60.8). ``mask_carry.STILL_OCCLUSION`` has
@@ -205,7 +214,7 @@ class SAM4DPredictor:
     def __init__(self, model: SAM4DLite, device: str | torch.device = "cpu", bank_cls: type[MemoryBank] = MemoryBank,
                  non_overlap: bool | str = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
                  cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
-                 lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, still_geometry: bool = False,
+                 lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, still_geometry: bool = True,
                  image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
@@ -411,16 +420,24 @@ class SAM4DPredictor:
         obj.bank.add(entry)
         obj.results[frame_idx] = self._result(out, 0, is_prompted=True)
         if self.still_geometry and frame_idx in obj.given_img:
-            self._set_anchor(obj, frame_idx, frame)
+            self._set_anchor(state, obj, frame_idx)
         return self._frame_outputs(state, frame_idx)
 
-    def _set_anchor(self, obj: ObjectState, frame_idx: int, frame: FrameFeatures) -> None:
-        """``still_geometry``: remember the object's given image mask and its LiDAR points (its LiDAR
-        mask there) on this prompted frame."""
-        res = obj.results[frame_idx]
-        pts = frame.points[(res.logits["pts"].float() > 0).to(frame.points.device)] if res.object_score["pts"] > 0 \
-            else frame.points[:0]
-        obj.anchor = (frame_idx, obj.given_img[frame_idx].cpu(), pts.cpu())
+    def _set_anchor(self, state: InferenceState, obj: ObjectState, frame_idx: int) -> None:
+        """``still_geometry``: remember the object's given image mask on this prompted frame, its
+        LiDAR points there (its given LiDAR mask, else the points the image mask shows,
+        ``mask_carry.mask_points``) and whether it is narrower than ``STILL_THIN`` cells."""
+        points = torch.as_tensor(np.asarray(state.sequence.frames[frame_idx].points))
+        given = obj.given_img[frame_idx].cpu()
+        lidar = obj.prompts[frame_idx].by_modality.get("pts")
+        if lidar is not None and lidar.mask is not None:
+            pts = points[lidar.mask.cpu() > 0.5]
+        else:
+            cam = state.sequence.cameras[state.camera]
+            pts = mask_points(given, points, torch.as_tensor(np.asarray(cam.K)),
+                              torch.as_tensor(np.asarray(cam.camera_to_lidar)))
+        cell = 4 * given.shape[1] / self.image_size  # a stride-4 cell of the model image, in camera pixels
+        obj.anchor = (frame_idx, given, pts, mask_width(given) < STILL_THIN * cell)
 
     def _decode_prompted(self, frame: FrameFeatures, prompt: ObjectPrompt, call: ObjectPrompt, cond):
         """One decoder pass of a prompted frame on its conditioned tokens ``cond``; a mask prompt is
@@ -522,7 +539,11 @@ class SAM4DPredictor:
                 continue
             pose0 = torch.as_tensor(np.asarray(state.sequence.frames[a[0]].lidar_to_world))
             moved = still_mask(a[1].numpy(), a[2], pose0, frame.lidar_to_world.cpu(), frame.points.cpu(), K, c2l)
-            if moved is not None:
+            if moved is None:
+                continue
+            if a[3]:  # a post: its moved mask alone
+                full[r] = torch.where(moved, full[r].clamp(min=STILL_LOGIT), full[r].clamp(max=-STILL_LOGIT))
+            else:
                 full[r][moved] = torch.clamp(full[r][moved], min=STILL_LOGIT)
 
     def _carried(self, state: InferenceState, prev_idx: int, objs: list[ObjectState], frame: FrameFeatures):

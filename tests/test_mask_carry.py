@@ -311,3 +311,28 @@ def test_still_mask_moves_a_still_post_by_the_ego_motion_hides_it_behind_a_passe
     assert hidden is not None and not (hidden & covered).any() and (hidden & ~covered).sum() > 0.5 * (got & ~covered).sum()
     driven = transform_points(to1, torch.cat([post + torch.tensor([1.0, 0, 0], dtype=torch.float64), ground]))
     assert still_mask(mask0, pts0, L0, L1, driven, _K, _C2L) is None
+
+
+def test_mask_points_keeps_the_surface_a_mask_shows_and_not_the_wall_behind():
+    """A post 10 m away before a wall at 20 m: the points its rasterised mask shows are the post's,
+    all of them, even from a loose mask (the wall's points in it lie past the depth window); an
+    empty mask shows none. ``mask_width`` is the post's width in pixels."""
+    from sam4d_lite.mask_carry import mask_points, mask_width
+
+    post = _bar(10.0, 0.5, n=60, width=0.2)
+    wall = torch.stack(torch.meshgrid(torch.linspace(-5, 5, 80, dtype=torch.float64),
+                                      torch.linspace(-1, 3, 40, dtype=torch.float64), indexing="ij"), -1).reshape(-1, 2)
+    wall = torch.cat([torch.full((len(wall), 1), 20.0, dtype=torch.float64), wall], 1)
+    scan = torch.cat([post, wall])
+    mask = _raster_px(post)
+    got = mask_points(mask.numpy(), scan, _K, _C2L)
+    assert len(got) == len(post) and torch.equal(got, post)
+    loose = torch.nn.functional.max_pool2d(mask.float()[None, None], 5, stride=1, padding=2)[0, 0] > 0
+    assert len(mask_points(loose, scan, _K, _C2L)) == len(post)
+    assert (torch.cdist(mask_points(loose, scan, _K, _C2L), post).min(1).values == 0).all()
+    assert len(mask_points(torch.zeros_like(mask), scan, _K, _C2L)) == 0
+    assert 2.0 <= mask_width(mask) <= 4.0  # 0.2 m at 10 m is 2 px at a focal length of 100 px; rasterised, 3-4
+    assert mask_width(torch.zeros(4, 4, dtype=torch.bool)) == 0.0
+    rect = torch.zeros(20, 20, dtype=torch.bool)
+    rect[2:12, 5:8] = True
+    assert mask_width(rect) == 3.0

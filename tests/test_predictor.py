@@ -388,9 +388,10 @@ def test_lidar_support_is_checked_and_moves_only_tracked_image_logits(seq, monke
 def test_still_geometry_adds_a_still_objects_moved_mask_to_the_returned_masks_only(seq):
     """A still object prompted by its masks on frame 0: with ``still_geometry`` the returned image
     logits are the plain ones raised to STILL_LOGIT exactly on ``mask_carry.still_mask`` of the given
-    mask; what is tracked (the stored results) does not change."""
-    from sam4d_lite.mask_carry import still_mask
-    from sam4d_lite.predictor import STILL_LOGIT
+    mask (and lowered to -STILL_LOGIT everywhere else for an object under STILL_THIN cells wide);
+    what is tracked (the stored results) does not change."""
+    from sam4d_lite.mask_carry import mask_width, still_mask
+    from sam4d_lite.predictor import STILL_LOGIT, STILL_THIN
 
     with pytest.raises(ValueError, match="still_geometry"):
         SAM4DPredictor(SAM4DLite(tiny_config()), still_geometry="yes")
@@ -421,12 +422,37 @@ def test_still_geometry_adds_a_still_objects_moved_mask_to_the_returned_masks_on
         pred.add_new_mask(state, 0, oid, f0.point_instance == oid, modality="pts")
         runs[on] = ({t: out["img"][0] for t, _, out in pred.propagate_in_video(state)}, state.objects[oid].results)
     (plain, res_plain), (geo, res_geo) = runs[False], runs[True]
+    thin = mask_width(f0.instance_maps["FRONT"] == oid) < STILL_THIN * 4 * cam.width / pred.image_size
     changed_somewhere = False
     for t in range(1, seq.num_frames):
         for m in ("img", "pts"):
             assert torch.equal(res_plain[t].logits[m], res_geo[t].logits[m])  # tracking untouched
         mv = moved(oid, t)
-        want = plain[t] if mv is None else torch.where(mv, plain[t].clamp(min=STILL_LOGIT), plain[t])
+        rest = plain[t].clamp(max=-STILL_LOGIT) if thin else plain[t]
+        want = plain[t] if mv is None else torch.where(mv, plain[t].clamp(min=STILL_LOGIT), rest)
         assert torch.equal(geo[t], want)
         changed_somewhere |= not torch.equal(geo[t], plain[t])
     assert changed_somewhere
+
+
+def test_still_geometry_anchors_an_image_only_prompt_on_the_points_its_mask_shows(seq):
+    """Prompted by its image mask alone, a still object's anchor holds the LiDAR points that mask
+    shows (``mask_carry.mask_points``), not the decoder's LiDAR guess; with a LiDAR mask given too,
+    that mask's points."""
+    from sam4d_lite.mask_carry import mask_points
+
+    f0 = seq.frames[0]
+    cam = seq.cameras["FRONT"]
+    ids, counts = np.unique(f0.point_instance[f0.point_instance > 0], return_counts=True)
+    oid = next(int(i) for i in ids[np.argsort(-counts)] if (f0.instance_maps["FRONT"] == i).sum() >= 20)
+    torch.manual_seed(0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    state = pred.init_state(seq)
+    pred.add_new_mask(state, 0, oid, f0.instance_maps["FRONT"] == oid, modality="img")
+    want = mask_points(f0.instance_maps["FRONT"] == oid, torch.as_tensor(f0.points), torch.as_tensor(cam.K),
+                       torch.as_tensor(cam.camera_to_lidar))
+    anchor = state.objects[oid].anchor
+    assert anchor is not None and anchor[0] == 0 and len(want) >= 3 and torch.equal(anchor[2], want)
+    pred.add_new_mask(state, 0, oid, f0.point_instance == oid, modality="pts")  # the anchor is set on image masks
+    pred.add_new_mask(state, 0, oid, f0.instance_maps["FRONT"] == oid, modality="img")
+    assert torch.equal(state.objects[oid].anchor[2], torch.as_tensor(f0.points[f0.point_instance == oid]))
