@@ -720,6 +720,12 @@ numbers of this run. What to keep in mind when reading them:
   Each image cell the LiDAR sees then takes half the logit of its points' LiDAR mask
   (`SAM4DPredictor(lidar_support=...)`, `evaluate --lidar-support 0` for none): the LiDAR masks
   drift less, and their points say where the object is not as well as where it is.
+  An object given an image mask prompt that stands still (its LiDAR points, moved by the
+  ego-motion, lie on the current scan) also has that mask, moved by the ego-motion at the camera's
+  resolution, added to its returned image masks, and a post under one stride-4 cell wide returns
+  it alone (`SAM4DPredictor(still_geometry=...)`, `evaluate --no-still-geometry` for the decoder's
+  masks): the stride-4 decoder thins a 2-3 pixel post away within a few frames. It changes only
+  the rows whose prompts include image masks (the first-frame mask rows).
   Last, the predictor runs the model at 1.25x the side it was trained at (`test_image_size`: the
   full model and camera-only at 320 px on the 256 px camera, the low-resolution model at 240),
   which gives every object more tokens and mask cells; `evaluate --image-size 256` runs the

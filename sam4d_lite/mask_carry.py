@@ -246,7 +246,9 @@ def warp_still(probs: torch.Tensor, flowed: torch.Tensor, prev_pts_probs: torch.
 # dev (semi first-frame mask, per-object image IoU, the moved mask added to the predictor's output):
 # posts 0.215 -> 0.497, cars 0.740 -> 0.740 (replacing the output instead: posts 0.652, cars 0.671).
 # SAM4DPredictor(still_geometry=True), semi first-frame mask, image / LiDAR mIoU: dev 62.0 / 74.4 ->
-# 67.0 / 74.4, val 67.1 / 69.3 -> 68.9 / 69.3.
+# 67.0 / 74.4, val 67.1 / 69.3 -> 68.9 / 69.3; with the anchor's points from the given image mask
+# (``mask_points``) and a post's moved mask returned alone (``predictor.STILL_THIN``): dev 70.5 / 74.4,
+# val 70.3 / 69.3.
 STILL_OCCLUSION = 1.0  # metres: a current LiDAR point this far in front of the object's plane hides it
 
 

@@ -78,7 +78,8 @@ STILL_LOGIT = 5.0  # what a still object's moved mask gives its returned logits 
 # mask alone: the decoder's output around a post is what it bled onto. Prototype on dev: posts 0.50
 # added, 0.65 replacing; cars 0.74 added, 0.67 replacing. Semi mask, image mIoU (anchors as now):
 # dev 67.0 -> 70.5 (posts 0.42 -> 0.60), val 68.9 -> 70.3; 6 px instead of 1 cell (3.2 px at 320)
-# also replaced a car half out of view at the image's edge (0.87 -> 0.66) and a cone (0.95 -> 0.91).
+# also replaced a car half out of view at the image's edge (0.87 -> 0.66) and a cone (0.95 -> 0.91);
+# 1.5 cells: dev 70.5, val 70.2; 2 cells: dev 68.6.
 STILL_THIN = 1.0
 
 
