@@ -27,9 +27,11 @@ from sam4d_lite import notebook as nb
 from sam4d_lite.cli import choose_car, pick_click
 from sam4d_lite.exercises import check
 from sam4d_lite.geometry import relative_pose
+from sam4d_lite.mask_carry import mask_width
 from sam4d_lite.mcma import align_memory
 from sam4d_lite.metrics import iou
-from sam4d_lite.viz import log_masks
+from sam4d_lite.predictor import SAM4DPredictor
+from sam4d_lite.viz import log_masks, save_strip
 
 args = nb.start("04_mcma", __doc__)
 torch.set_grad_enabled(False)  # we only look: the predictor's cached features are inference tensors
@@ -237,6 +239,54 @@ nb.print_table(
 if not trained:
     print("(untrained model: the IoUs are meaningless; the geometry above is not)")
 
+# %% A still post, kept by the geometry. The decoder works at stride 4 of the model image, so a post
+# two or three pixels wide is a column of cells that it thins away within a few frames (on dev, the
+# decoder alone follows posts at 0.22 image IoU, cars at 0.74). A still object given an image mask
+# needs nothing learned to be followed: the ego-motion says where it went. The predictor moves the
+# given mask by the ego-motion at the camera's resolution (a plane at the median depth of the LiDAR
+# points the mask shows), clears what a LiDAR point in front hides, and adds it to the returned
+# mask; a post returns it alone (SAM4DPredictor(still_geometry=True), the default; mask_carry.still_mask).
+# What it tracks, carries and remembers stays the decoder's. A test-split scene with a lamp post:
+nb.section("a still post: the decoder alone and the given mask moved by the ego-motion")
+post_seq = generate_sequence(SceneConfig(seed=3002, num_frames=NUM_FRAMES))
+p0 = post_seq.frames[0]
+posts = [i.id for i in post_seq.instances if post_seq.class_name(i.class_id) == "pole" and not i.dynamic
+         and (p0.instance_maps["FRONT"] == i.id).sum() >= 100 and (p0.point_instance == i.id).sum() >= 10]
+post = max(posts, key=lambda i: (p0.instance_maps["FRONT"] == i).sum())
+given = p0.instance_maps["FRONT"] == post
+print(f"post {post}: {given.sum()} pixels, {mask_width(given):.0f} px wide, "
+      f"{(p0.point_instance == post).sum()} LiDAR points on frame 0; prompted by its image mask alone")
+runs = {}
+for name, pred in (("decoder alone", SAM4DPredictor(model, device=predictor.device, still_geometry=False)),
+                   ("still_geometry", predictor)):
+    st = pred.init_state(post_seq)
+    pred.add_new_mask(st, 0, post, given)
+    runs[name] = {t: logits["img"][0].numpy() > 0 for t, _, logits in pred.propagate_in_video(st)}
+truth_post = {t: post_seq.frames[t].instance_maps["FRONT"] == post for t in runs["decoder alone"]}
+nb.print_table([{"frame": t, **{f"{n}: image IoU %": 100 * iou(runs[n][t], truth_post[t]) for n in runs}}
+                for t in sorted(truth_post)], fmt=".1f")
+ys, xs = np.nonzero(truth_post[T_LAST] | given)
+y0, y1 = max(0, ys.min() - 12), min(given.shape[0], ys.max() + 13)
+x0, x1 = max(0, xs.min() - 24), min(given.shape[1], xs.max() + 25)
+
+
+def hits(image, pred, gt):
+    """The image with the mask's hits yellow, its extra pixels red and what it missed green."""
+    out = image.copy()
+    out[pred & gt], out[pred & ~gt], out[gt & ~pred] = (255, 230, 0), (230, 30, 30), (40, 220, 60)
+    return out
+
+
+tiles = [hits(post_seq.frames[T_LAST].images["FRONT"], runs[n][T_LAST], truth_post[T_LAST])[y0:y1, x0:x1]
+         .repeat(3, 0).repeat(3, 1) for n in runs]
+strip = nb.out_path("still_post.png")
+save_strip(strip, tiles, ncols=2, labels=[f"{n}, frame {T_LAST}" for n in runs])
+print("in the figure: yellow the mask's hits, red its extra pixels, green what it missed. The decoder keeps the\n"
+      "part of the post the LiDAR's beams cover; the moved mask keeps all of it, a pixel off at one side: a binary\n"
+      "mask warped by the ego-motion lands up to a pixel from where the post's pixel centres fall, which on a post\n"
+      "2-3 pixels wide is what its IoU loses")
+nb.image(strip, "figures/still_post")
+
 # %% Exercise 1: the ego-motion. Complete `my_relative_pose(L_t, L_src)`: the 4x4 transform that
 # maps points of LiDAR frame src into LiDAR frame t, given both ego poses (lidar_to_world).
 nb.section("exercises")
@@ -271,5 +321,19 @@ def my_ego_sources(uv, depth, K, camera_to_lidar, T_prev_from_t):
 
 
 check("ego_sources", my_ego_sources)
+
+# %% Exercise 4: the points a mask shows. still_geometry needs an object's LiDAR points on its
+# prompted frame; given only its image mask, they are the points that mask shows. Complete
+# `my_mask_points(mask, points, K, camera_to_lidar)`: the points (N, 3) whose projections (nearest
+# pixel, `geometry.project`) fall inside the (H, W) mask and in front of the camera (z > 0.1), within
+# the depth window [z_near - 0.5, z_near + 4] m, z_near the 0.1 quantile of those points' depths
+# (the wall behind a loose mask's edge projects into it too); none when fewer than 3 fall inside.
+
+
+def my_mask_points(mask, points, K, camera_to_lidar):
+    raise NotImplementedError
+
+
+check("mask_points", my_mask_points)
 
 nb.finish(args)

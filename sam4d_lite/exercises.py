@@ -391,7 +391,7 @@ def _register_all() -> None:
     from . import geometry, metrics, sparse, train, umpe
     from .geometry import lift, project, relative_pose
     from .guided_upsampling import box_mean
-    from .mask_carry import ego_sources
+    from .mask_carry import ego_sources, mask_points
     from .mcma import align_memory as _align_memory
     from .memory import MemoryBank, MemoryEntry
     from .model import camera_to_model_pixels
@@ -767,6 +767,67 @@ def _register_all() -> None:
                     lambda uv, d, K, c2l, T: ego_sources(uv, torch.ones_like(d), K, c2l, T),
                     "lift each pixel at its own depth: the ray K^-1 [u, v, 1] is the point at depth 1",
                 ),
+            ),
+        )
+    )
+
+    def mask_points_inputs(rng, trial):
+        K, c2l = _intrinsics(rng), _camera_to_lidar(rng)
+        W, H = 256, 192
+        n, m = (12, 12) if trial == 0 else (int(rng.integers(40, 300)), int(rng.integers(50, 400)))
+        d = rng.uniform(6, 20)  # camera frame: a small object at depth d, a wall 6-12 m behind it
+        w = rng.uniform(0.3, 2.0)
+        obj = np.stack([rng.uniform(-w / 2, w / 2, n), rng.uniform(-1, 1, n), d + rng.uniform(0, 0.5, n)], 1)
+        wall = np.stack([rng.uniform(-w, w, m), rng.uniform(-1.5, 1.5, m), np.full(m, d + rng.uniform(6, 12))], 1)
+        # points behind the camera on the object's own rays: they project into its mask too
+        behind = -obj[: max(3, n // 4)] * rng.uniform(0.3, 1.0, (max(3, n // 4), 1))
+        cam = np.concatenate([obj, wall, behind])[rng.permutation(n + m + max(3, n // 4))]
+        lidar = cam @ c2l[:3, :3].T + c2l[:3, 3]
+        uv = np.floor(obj[:, :2] / obj[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]] + 0.5).astype(int)
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        mask = np.zeros((H, W), bool)
+        mask[uv[ok, 1], uv[ok, 0]] = True
+        mask = dilate(mask, int(rng.integers(0, 3)))  # a loose mask: the wall shows through its edge
+        return (mask, torch.from_numpy(lidar), torch.from_numpy(K), torch.from_numpy(c2l)), {}
+
+    def dilate(mask, r):
+        if r == 0:
+            return mask
+        t = torch.from_numpy(mask).float()[None, None]
+        return (torch.nn.functional.max_pool2d(t, 2 * r + 1, stride=1, padding=r)[0, 0] > 0).numpy()
+
+    def points_in_mask(mask, points, K, c2l, front=True):
+        uv, z = project(points, K, c2l)
+        u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
+        H, W = mask.shape
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H) & ((z > 0.1) if front else True)
+        inside = torch.zeros(len(points), dtype=torch.bool)
+        inside[ok] = torch.as_tensor(mask)[v[ok], u[ok]]
+        return inside, z
+
+    def no_window(mask, points, K, c2l):
+        inside, _ = points_in_mask(mask, points, K, c2l)
+        return points[inside]
+
+    def behind_too(mask, points, K, c2l):
+        inside, z = points_in_mask(mask, points, K, c2l, front=False)
+        near = float(torch.quantile(z[inside], 0.1))
+        return points[inside & (z >= near - 0.5) & (z <= near + 4.0)]
+
+    register(
+        Exercise(
+            "mask_points",
+            mask_points,
+            mask_points_inputs,
+            notebook="04_mcma",
+            summary="mask_points(mask (H,W) bool, points (N,3), K, camera_to_lidar) -> (n,3): the LiDAR points "
+            "the image mask shows (projecting into it, in front of the camera, in the depth window "
+            "[z_near - 0.5, z_near + 4] m with z_near the 0.1 quantile of their depths; none if fewer than 3)",
+            mistakes=(
+                (no_window, "the wall behind the object projects into the mask too: keep only the depth window "
+                            "from 0.5 m in front of the near surface (0.1 quantile of the depths) to 4 m behind it"),
+                (behind_too, "points behind the camera (z <= 0.1) project too, mirrored through the centre: "
+                             "they are not in view, keep only z > 0.1"),
             ),
         )
     )

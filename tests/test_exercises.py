@@ -27,6 +27,7 @@ def test_the_notebooks_exercises_are_registered():
         "relative_pose",
         "align_memory",
         "ego_sources",
+        "mask_points",
         "model_pixels",
         "box_mean",
         "focal_loss",
