@@ -531,12 +531,14 @@ class SAM4DPredictor:
 
     def _add_still(self, state: InferenceState, frame: FrameFeatures, obj_ids: list[int], full: torch.Tensor) -> None:
         """``still_geometry``: each still object's anchored image mask moved onto this frame, added to
-        its camera-resolution logits ``full`` (B, H, W); in place."""
+        its camera-resolution logits ``full`` (B, H, W); in place. Not on a frame the user prompted
+        that object on: there the user's prompt says what the object is (a negative click must be
+        able to take pixels away)."""
         cam = state.sequence.cameras[state.camera]
         K, c2l = torch.as_tensor(np.asarray(cam.K)), torch.as_tensor(np.asarray(cam.camera_to_lidar))
         for r, oid in enumerate(obj_ids):
             a = state.objects[oid].anchor
-            if a is None or a[0] == frame.frame_idx or not len(a[2]):
+            if a is None or frame.frame_idx in state.objects[oid].prompts or not len(a[2]):
                 continue
             pose0 = torch.as_tensor(np.asarray(state.sequence.frames[a[0]].lidar_to_world))
             moved = still_mask(a[1].numpy(), a[2], pose0, frame.lidar_to_world.cpu(), frame.points.cpu(), K, c2l)

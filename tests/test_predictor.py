@@ -414,13 +414,14 @@ def test_still_geometry_adds_a_still_objects_moved_mask_to_the_returned_masks_on
     assert oid is not None, "the test scene needs a still object seen by both sensors"
     torch.manual_seed(0)
     model = SAM4DLite(tiny_config())
-    runs = {}
+    runs, states = {}, {}
     for on in (False, True):
         pred = SAM4DPredictor(model, still_geometry=on)
         state = pred.init_state(seq)
         pred.add_new_mask(state, 0, oid, f0.instance_maps["FRONT"] == oid, modality="img")
         pred.add_new_mask(state, 0, oid, f0.point_instance == oid, modality="pts")
         runs[on] = ({t: out["img"][0] for t, _, out in pred.propagate_in_video(state)}, state.objects[oid].results)
+        states[on] = (pred, state)
     (plain, res_plain), (geo, res_geo) = runs[False], runs[True]
     thin = mask_width(f0.instance_maps["FRONT"] == oid) < STILL_THIN * 4 * cam.width / pred.image_size
     changed_somewhere = False
@@ -433,6 +434,12 @@ def test_still_geometry_adds_a_still_objects_moved_mask_to_the_returned_masks_on
         assert torch.equal(geo[t], want)
         changed_somewhere |= not torch.equal(geo[t], plain[t])
     assert changed_somewhere
+    # A frame the user corrects (a negative click) shows what the user's prompts give, not the moved mask.
+    t = next(t for t in range(1, seq.num_frames) if not torch.equal(geo[t], plain[t]))
+    ys, xs = np.nonzero(seq.frames[t].instance_maps["FRONT"] == oid)
+    click = dict(points=[[float(xs[0]), float(ys[0])]], labels=[0], clear_old_points=False)
+    outs = [p.add_new_points_or_box(st, t, oid, **click)[2]["img"][0] for p, st in (states[False], states[True])]
+    assert torch.equal(outs[0], outs[1])
 
 
 def test_still_geometry_anchors_an_image_only_prompt_on_the_points_its_mask_shows(seq):
