@@ -60,7 +60,12 @@ class GuidedFilter:
 
     Call with (B, H, W) maps (mask probabilities) to get (B, H, W) filtered maps.
 
-    The guide's window means are of the whole image, so a crop of them is exact for any window.
+    The guide-only terms (window means and inverse covariances) are computed for the region a call
+    filters, from the guide widened by r around it: every window centred in the region then lies in
+    the widened guide (or is clipped by the image's own border, as it is in the whole image), so
+    they equal the whole image's there. One call computes them once, over the box holding every
+    map's crop: for one small mask that is its crop, not the whole image (a 256 px camera: the whole
+    image's terms took ~8 of the 20 ms that filtering one car took on a 2-core CPU).
     """
 
     def __init__(self, guide, radius: int, eps: float):
@@ -72,13 +77,25 @@ class GuidedFilter:
         if g.ndim != 3 or g.shape[-1] != 3:
             raise ValueError(f"guide must be an (H, W, 3) image, got shape {tuple(g.shape)}")
         g = g.float() / 255.0 if g.dtype == torch.uint8 else g.float()
-        self.radius = radius
+        self.radius, self.eps = radius, eps
         self.I = g.permute(2, 0, 1).contiguous()  # (3, H, W)
-        self.mean_I = box_mean(self.I, radius)
+
+    def _guide_terms(self, ys: slice, xs: slice) -> tuple[torch.Tensor, torch.Tensor]:
+        """The guide's window means (3, h, w) and inverse window covariances (3, 3, h, w) over the
+        region (ys, xs) (the class docstring: from the guide widened by r, then cropped)."""
         H, W = self.I.shape[-2:]
-        outer = (self.I[:, None] * self.I[None]).reshape(9, H, W)
-        cov = box_mean(outer, radius).reshape(3, 3, H, W) - self.mean_I[:, None] * self.mean_I[None]
-        self.inv_sigma = _inverse_3x3(cov + eps * torch.eye(3)[:, :, None, None])  # (3, 3, H, W)
+        r = self.radius
+        y0, y1, _ = ys.indices(H)
+        x0, x1, _ = xs.indices(W)
+        Y0, Y1, X0, X1 = max(0, y0 - r), min(H, y1 + r), max(0, x0 - r), min(W, x1 + r)
+        I = self.I[:, Y0:Y1, X0:X1]
+        h, w = I.shape[-2:]
+        mean_I = box_mean(I, r)
+        outer = (I[:, None] * I[None]).reshape(9, h, w)
+        cov = box_mean(outer, r).reshape(3, 3, h, w) - mean_I[:, None] * mean_I[None]
+        inner = (slice(y0 - Y0, y1 - Y0), slice(x0 - X0, x1 - X0))
+        cov = cov[(..., *inner)] + self.eps * torch.eye(3)[:, :, None, None]
+        return mean_I[(..., *inner)], _inverse_3x3(cov)
 
     def __call__(self, p: torch.Tensor, support: float = 0.0) -> torch.Tensor:
         """Filter (B, H, W) maps. ``support`` > 0: each map is filtered only inside the box around
@@ -94,20 +111,34 @@ class GuidedFilter:
             return self._filter(p, slice(None), slice(None))
         out = p.clone()
         m = 3 * self.radius + 1
+        crops = {}
         for b in range(p.shape[0]):
             on = p[b] > support
             if not on.any():
                 continue
             rows, cols = on.any(1).nonzero()[:, 0], on.any(0).nonzero()[:, 0]
-            ys = slice(max(0, int(rows[0]) - m), min(H, int(rows[-1]) + m + 1))
-            xs = slice(max(0, int(cols[0]) - m), min(W, int(cols[-1]) + m + 1))
-            out[b, ys, xs] = self._filter(p[b: b + 1, ys, xs], ys, xs)[0]
+            crops[b] = (max(0, int(rows[0]) - m), min(H, int(rows[-1]) + m + 1),
+                        max(0, int(cols[0]) - m), min(W, int(cols[-1]) + m + 1))
+        if not crops:
+            return out
+        # The guide's terms once, over the box holding every crop (one mask: its crop alone).
+        Y0, Y1 = min(c[0] for c in crops.values()), max(c[1] for c in crops.values())
+        X0, X1 = min(c[2] for c in crops.values()), max(c[3] for c in crops.values())
+        mean_I, inv_sigma = self._guide_terms(slice(Y0, Y1), slice(X0, X1))
+        for b, (y0, y1, x0, x1) in crops.items():
+            ys, xs = slice(y0, y1), slice(x0, x1)
+            local = (slice(y0 - Y0, y1 - Y0), slice(x0 - X0, x1 - X0))
+            terms = (mean_I[(..., *local)], inv_sigma[(..., *local)])
+            out[b, ys, xs] = self._filter(p[b: b + 1, ys, xs], ys, xs, terms)[0]
         return out
 
-    def _filter(self, p: torch.Tensor, ys: slice, xs: slice) -> torch.Tensor:
-        """The filter on (B, h, w) maps over the window (ys, xs) of the guide."""
+    def _filter(self, p: torch.Tensor, ys: slice, xs: slice,
+                terms: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
+        """The filter on (B, h, w) maps over the window (ys, xs) of the guide; ``terms``: the guide's
+        terms there (``_guide_terms``), computed when not given."""
         B, (h, w), r = p.shape[0], p.shape[-2:], self.radius
-        I, mean_I, inv_sigma = self.I[:, ys, xs], self.mean_I[:, ys, xs], self.inv_sigma[..., ys, xs]
+        I = self.I[:, ys, xs]
+        mean_I, inv_sigma = self._guide_terms(ys, xs) if terms is None else terms
         mean_p = box_mean(p, r)  # (B, h, w)
         Ip = (I[None] * p[:, None]).reshape(B * 3, h, w)
         cov_Ip = box_mean(Ip, r).reshape(B, 3, h, w) - mean_I[None] * mean_p[:, None]
