@@ -771,6 +771,13 @@ def _register_all() -> None:
         )
     )
 
+    def dilate(mask, r):
+        """A boolean mask grown by r pixels (a (2r+1)^2 max)."""
+        if r == 0:
+            return mask
+        t = torch.from_numpy(mask).float()[None, None]
+        return (torch.nn.functional.max_pool2d(t, 2 * r + 1, stride=1, padding=r)[0, 0] > 0).numpy()
+
     def mask_points_inputs(rng, trial):
         K, c2l = _intrinsics(rng), _camera_to_lidar(rng)
         W, H = 256, 192
@@ -789,12 +796,6 @@ def _register_all() -> None:
         mask[uv[ok, 1], uv[ok, 0]] = True
         mask = dilate(mask, int(rng.integers(0, 3)))  # a loose mask: the wall shows through its edge
         return (mask, torch.from_numpy(lidar), torch.from_numpy(K), torch.from_numpy(c2l)), {}
-
-    def dilate(mask, r):
-        if r == 0:
-            return mask
-        t = torch.from_numpy(mask).float()[None, None]
-        return (torch.nn.functional.max_pool2d(t, 2 * r + 1, stride=1, padding=r)[0, 0] > 0).numpy()
 
     def points_in_mask(mask, points, K, c2l, front=True):
         uv, z = project(points, K, c2l)
@@ -826,8 +827,8 @@ def _register_all() -> None:
             mistakes=(
                 (no_window, "the wall behind the object projects into the mask too: keep only the depth window "
                             "from 0.5 m in front of the near surface (0.1 quantile of the depths) to 4 m behind it"),
-                (behind_too, "points behind the camera (z <= 0.1) project too, mirrored through the centre: "
-                             "they are not in view, keep only z > 0.1"),
+                (behind_too, "points behind the camera (z <= 0.1) project into the image too (x / z keeps its "
+                             "value when both change sign): they are not in view, keep only z > 0.1"),
             ),
         )
     )
