@@ -252,6 +252,14 @@ def warp_still(probs: torch.Tensor, flowed: torch.Tensor, prev_pts_probs: torch.
 STILL_OCCLUSION = 1.0  # metres: a current LiDAR point this far in front of the object's plane hides it
 
 
+def _pixels(points: torch.Tensor, K: torch.Tensor, camera_to_lidar: torch.Tensor, H: int, W: int):
+    """Points (N, 3) -> the nearest pixel (u, v) (N,) each projects to, camera depth z (N,), and
+    whether that pixel lies in the H x W image (N,) (check z for in front)."""
+    uv, z = project(points.double(), K.double(), camera_to_lidar.double())
+    u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
+    return u, v, z, (u >= 0) & (u < W) & (v >= 0) & (v < H)
+
+
 def still_mask(mask: np.ndarray, points: torch.Tensor, pose0: torch.Tensor, pose: torch.Tensor, scan: torch.Tensor,
                K: torch.Tensor, camera_to_lidar: torch.Tensor) -> torch.Tensor | None:
     """The (H, W) camera-resolution ``mask`` of a still object on its prompted frame, moved onto the
@@ -299,9 +307,8 @@ def still_mask(mask: np.ndarray, points: torch.Tensor, pose0: torch.Tensor, pose
     src = ego_sources(torch.stack([xs, ys], -1).reshape(-1, 2), torch.full((xs.numel(),), d, dtype=torch.float64), K,
                       camera_to_lidar, T_back)
     warped = _sample_at(m, src.reshape(y1 - y0, x1 - x0, 2)) > 0.5
-    uv, zs = project(scan.double(), K.double(), camera_to_lidar.double())
-    u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
-    front = (zs > 0) & (zs < d - STILL_OCCLUSION) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    u, v, zs, seen = _pixels(scan, K, camera_to_lidar, H, W)
+    front = seen & (zs > 0) & (zs < d - STILL_OCCLUSION)
     hidden = torch.zeros(1, 1, H, W)
     hidden[0, 0, v[front], u[front]] = 1.0
     hidden = F.max_pool2d(hidden, 3, stride=1, padding=1)[0, 0] > 0  # a point hides its 3x3 pixels
@@ -329,9 +336,8 @@ def mask_points(mask: np.ndarray | torch.Tensor, points: torch.Tensor, K: torch.
 
     m = torch.as_tensor(np.asarray(mask)).bool()
     H, W = m.shape
-    uv, z = project(points.double(), K.double(), camera_to_lidar.double())
-    u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
-    ok = (z > 0.1) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    u, v, z, seen = _pixels(points, K, camera_to_lidar, H, W)
+    ok = seen & (z > 0.1)
     inside = torch.zeros(len(points), dtype=torch.bool, device=points.device)
     inside[ok] = m[v[ok], u[ok]].to(points.device)
     if int(inside.sum()) < STILL_MIN_POINTS:
