@@ -726,6 +726,10 @@ numbers of this run. What to keep in mind when reading them:
   it alone (`SAM4DPredictor(still_geometry=...)`, `evaluate --no-still-geometry` for the decoder's
   masks): the stride-4 decoder thins a 2-3 pixel post away within a few frames. It changes only
   the rows whose prompts include image masks (the first-frame mask rows).
+  A tracked LiDAR mask keeps only the points on surfaces (clusters of the scan, less the ground)
+  that its carry reaches, in the LiDAR or moved across from the image
+  (`SAM4DPredictor(cluster_bound=...)`, `evaluate --no-cluster-bound` for the decoder's): a tracked
+  mask spreads onto an untracked car that comes alongside, and the carry then keeps the spread.
   Last, the predictor runs the model at 1.25x the side it was trained at (`test_image_size`: the
   full model and camera-only at 320 px on the 256 px camera, the low-resolution model at 240),
   which gives every object more tokens and mask cells; `evaluate --image-size 256` runs the
@@ -773,7 +777,8 @@ def build_predictor(checkpoint: str | None, variant: str, device: str, carry_war
                     **predictor_kwargs):
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
     (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``carry_blend``,
-    ``lidar_support``, ``lift_clicks``, ``still_geometry``, ``image_size``); ``carry_warp`` overrides the config's."""
+    ``lidar_support``, ``lift_clicks``, ``still_geometry``, ``cluster_bound``, ``image_size``); ``carry_warp``
+    overrides the config's."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
@@ -795,7 +800,8 @@ def _predictor(args, checkpoint: str | None, variant: str):
                            cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
                            cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
                            lidar_support=args.lidar_support, lift_clicks=not args.no_lift_clicks,
-                           still_geometry=args.still_geometry, image_size=args.image_size, carry_warp=args.carry_warp)
+                           still_geometry=args.still_geometry, cluster_bound=args.cluster_bound,
+                           image_size=args.image_size, carry_warp=args.carry_warp)
 
 
 def evaluate(args) -> dict:
@@ -870,6 +876,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-still-geometry", dest="still_geometry", action="store_false",
                    help="do not add to a still object's returned image mask its given image mask prompt, moved by "
                         "the ego-motion (SAM4DPredictor(still_geometry=False): the decoder's masks)")
+    p.add_argument("--no-cluster-bound", dest="cluster_bound", action="store_false",
+                   help="keep a tracked LiDAR mask's points on surfaces its carry does not reach "
+                        "(SAM4DPredictor(cluster_bound=False): the decoder's masks)")
     p.add_argument("--no-lift-clicks", action="store_true",
                    help="do not add an image click's LiDAR point as a LiDAR click (the paper's predictor)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,

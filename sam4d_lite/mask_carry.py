@@ -44,7 +44,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .geometry import lift, project, relative_pose, transform_points
+from .geometry import dbscan, lift, project, relative_pose, transform_points
 from .prompts import ModalityPrompt, ObjectPrompt
 
 CARRY_VOXEL = 0.5  # metres: LiDAR rescans a surface a few tens of cm away from its last samples
@@ -352,6 +352,58 @@ def mask_width(mask: np.ndarray | torch.Tensor) -> float:
     w = torch.as_tensor(np.asarray(mask)).bool().sum(1)
     w = w[w > 0]
     return float(w.float().median()) if len(w) else 0.0
+
+
+# cluster_bound (SAM4DPredictor): a tracked LiDAR mask keeps only the clusters of points its carry reaches.
+BOUND_LINK = 0.5  # metres: two points closer than this are one surface (64 beams sample a car every ~0.2 m at 30 m)
+BOUND_GROUND = 0.3  # metres above the crop's ground (its 10th-percentile height): left out of the clusters
+BOUND_PAD = 1.0  # metres around the mask and its seeds, in bird's-eye view, that the clusters are built over
+
+
+def carry_bound(mask: torch.Tensor, seeds: torch.Tensor, points: torch.Tensor, link: float = BOUND_LINK,
+                ground: float = BOUND_GROUND, pad: float = BOUND_PAD) -> torch.Tensor:
+    """The points of a tracked LiDAR ``mask`` (N,) bool that lie on a surface none of ``seeds`` (N,)
+    bool touches: (N,) bool, to be switched off. ``points`` (N, 3) the scan.
+
+    The surfaces: the scan's points within ``pad`` of the mask and the seeds (bird's-eye box),
+    less the ground (``ground`` above their 10th-percentile height), linked into clusters by
+    ``link`` (``geometry.dbscan`` with one point a core, single linkage). A cluster holding a
+    seed stays; the mask's points on the others go. Ground points are never dropped (they link
+    everything, and the decoder's mask rarely spreads over the road alone). Nothing goes when no
+    cluster holds a seed: the seeds are not on the object then, the decoder may be.
+
+    Why: a tracked mask spreads onto an untracked car that comes alongside (the two touch in the
+    decoder's stride-16 tokens, not in the scan), and once it has, the carry holds both and the
+    spread is kept for good (dev, semi mask: 11 of 72 objects with a LiDAR mask over 3x their
+    true points on some frame). The seeds are what the previous frame said the object is: its
+    carried LiDAR mask and its carried image mask moved into the LiDAR (``image_to_lidar``), so a
+    LiDAR carry that lay on a neighbour while the object had no points does not lock that
+    neighbour in. A disc around the carried mask's centre was tried first: the ego-motion carry
+    lags a moving car, and the disc cut it (``docs/HISTORY.md``).
+    """
+    if mask.shape != seeds.shape or mask.shape != points.shape[:1]:
+        raise ValueError(f"carry_bound: mask {tuple(mask.shape)}, seeds {tuple(seeds.shape)} and points "
+                         f"{tuple(points.shape)} must all have one entry per point")
+    drop = torch.zeros_like(mask)
+    if int(mask.sum()) < 2 or not bool(seeds.any()):
+        return drop
+    p = points.detach().cpu().double().numpy()
+    m, s = mask.cpu().numpy(), seeds.cpu().numpy()
+    both = p[m | s, :2]
+    lo, hi = both.min(0) - pad, both.max(0) + pad
+    crop = np.flatnonzero(((p[:, :2] >= lo) & (p[:, :2] <= hi)).all(1))
+    z = p[crop, 2]
+    crop = crop[z >= np.percentile(z, 10) + ground]
+    if not len(crop):
+        return drop
+    lab = dbscan(p[crop], eps=link, min_samples=1)
+    kept = np.zeros(int(lab.max()) + 1, bool)
+    kept[lab[s[crop]]] = True
+    if not kept.any():
+        return drop
+    out = crop[~kept[lab] & m[crop]]
+    drop[torch.as_tensor(out, dtype=torch.long, device=drop.device)] = True
+    return drop
 
 
 def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, torch.Tensor],

@@ -29,8 +29,8 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
-from .mask_carry import mask_points, mask_width, still_mask
-from .mask_transfer import holds_object, holds_objects, lidar_support, lift_clicks, other, transfer
+from .mask_carry import carry_bound, mask_points, mask_width, still_mask
+from .mask_transfer import MIN_SOURCE, holds_object, holds_objects, lidar_support, lift_clicks, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt, check_modality
@@ -204,6 +204,17 @@ class SAM4DPredictor:
         keeps a still post whole. Only given masks: the decoder's own mask of a box- or click-prompted
         frame, moved so, lowered the box row (val 61.7 -> 60.8). ``mask_carry.STILL_OCCLUSION`` has
         the measurements. Costs ~15 ms per frame and still object (a 2-core CPU, 256 px camera).
+      cluster_bound: a tracked frame's LiDAR mask keeps only the points on surfaces (clusters of the
+        scan, the ground left out) that its carry reaches: the carried LiDAR mask, or the carried
+        image mask moved into the LiDAR (``mask_carry.carry_bound``; our addition, on by default;
+        False is the decoder's output). A tracked mask spreads onto an untracked car that comes
+        alongside, and the carry then keeps the spread for good; the image follows it through
+        ``lidar_support``. Applied after ``cross_refine``, before ``lidar_support``, so what is
+        stored, carried and remembered is the bounded mask. Semi-supervised, first-frame mask,
+        image / LiDAR mIoU: dev 70.5 / 74.4 -> 71.1 / 75.7, val 70.3 / 69.3 -> 71.8 / 72.0;
+        without the image mask's seeds dev 70.5 / 73.3, val 71.7 / 70.6 (a LiDAR carry that lay on
+        a neighbour while the object had no points kept the neighbour and dropped the object);
+        linking at 0.35 or 0.7 m instead of 0.5: within 0.2.
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
@@ -216,7 +227,7 @@ class SAM4DPredictor:
                  non_overlap: bool | str = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
                  cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
                  lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, still_geometry: bool = True,
-                 image_size: int | None = None):
+                 cluster_bound: bool = True, image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -242,6 +253,9 @@ class SAM4DPredictor:
         if not isinstance(still_geometry, (bool, np.bool_)):
             raise ValueError(f"still_geometry must be a bool, got {still_geometry!r}")
         self.still_geometry = bool(still_geometry) and both
+        if not isinstance(cluster_bound, (bool, np.bool_)):
+            raise ValueError(f"cluster_bound must be a bool, got {cluster_bound!r}")
+        self.cluster_bound = bool(cluster_bound) and both
         self.lift_clicks = bool(lift_clicks) and both
         cfg = model.config
         self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
@@ -596,6 +610,25 @@ class SAM4DPredictor:
                     getattr(again, name)[m] = getattr(out, name)[m]
         return again
 
+    def _bound_lidar(self, frame: FrameFeatures, out: TrackOutput, carried: list[ObjectPrompt | None]) -> None:
+        """``cluster_bound``: each tracked LiDAR mask less its points on surfaces its carry does not
+        reach (``mask_carry.carry_bound``), those lowered to at most -10 as ``non_overlapping``
+        lowers a lost point; in place. The seeds: the carried LiDAR mask's points and the carried
+        image mask moved into the LiDAR; an object with fewer than ``MIN_SOURCE`` of them, or
+        judged absent from the LiDAR, keeps its mask."""
+        for b, c in enumerate(carried):
+            if c is None or float(out.object_score["pts"][b]) <= 0:
+                continue
+            seeds = c.by_modality["pts"].mask > 0.5
+            img = c.by_modality["img"].mask
+            if holds_object(img):
+                seeds = seeds | (transfer(img[None].float(), "img", "pts", frame)[0] > 0.5)
+            if int(seeds.sum()) < MIN_SOURCE:
+                continue
+            lg = out.masks["pts"][b]
+            drop = carry_bound(lg > 0, seeds, frame.points)
+            lg[drop] = lg[drop].clamp(max=-10.0)
+
     def _add_lidar_support(self, frame: FrameFeatures, out: TrackOutput) -> None:
         """``lidar_support``: the image logits of the objects present in both modalities, whose LiDAR
         mask holds the object, plus the share of ``mask_transfer.lidar_support``; in place."""
@@ -641,6 +674,8 @@ class SAM4DPredictor:
                 out = self.model.decode(frame, prompts, cond)
                 if self.cross_refine:
                     out = self._cross_refine(frame, out, cond)
+                if self.cluster_bound:
+                    self._bound_lidar(frame, out, prompts)
                 if self.lidar_support:
                     self._add_lidar_support(frame, out)
                 if self.carry_blend:

@@ -6,7 +6,17 @@ import pytest
 import torch
 
 from sam4d_lite.geometry import se3_inverse, transform_points
-from sam4d_lite.mask_carry import carry_points, carry_prompts, image_flow, model_gray, warp_by_flow
+from sam4d_lite.mask_carry import (
+    BOUND_GROUND,
+    BOUND_LINK,
+    BOUND_PAD,
+    carry_bound,
+    carry_points,
+    carry_prompts,
+    image_flow,
+    model_gray,
+    warp_by_flow,
+)
 
 
 def _pose(yaw: float, t) -> torch.Tensor:
@@ -336,3 +346,64 @@ def test_mask_points_keeps_the_surface_a_mask_shows_and_not_the_wall_behind():
     rect = torch.zeros(20, 20, dtype=torch.bool)
     rect[2:12, 5:8] = True
     assert mask_width(rect) == 3.0
+
+
+def _bound_reference(mask, seeds, points, link, ground, pad):
+    """carry_bound's written rule as a plain flood fill over the cropped, non-ground points."""
+    p = points.double()
+    both = p[mask | seeds, :2]
+    lo, hi = both.min(0).values - pad, both.max(0).values + pad
+    crop = [i for i in range(len(p)) if bool(((p[i, :2] >= lo) & (p[i, :2] <= hi)).all())]
+    z = p[crop, 2].numpy()
+    level = np.percentile(z, 10) + ground
+    crop = [i for i in crop if float(p[i, 2]) >= level]
+    reached = {i for i in crop if bool(seeds[i])}
+    todo = list(reached)
+    while todo:
+        i = todo.pop()
+        for j in crop:
+            if j not in reached and float((p[i] - p[j]).norm()) <= link:
+                reached.add(j)
+                todo.append(j)
+    drop = torch.zeros_like(mask)
+    if reached:
+        for i in crop:
+            drop[i] = bool(mask[i]) and i not in reached
+    return drop
+
+
+def _block(rng, centre, size, n):
+    return torch.as_tensor(centre + (rng.random((n, 3)) - 0.5) * size, dtype=torch.float32)
+
+
+def test_carry_bound_drops_the_neighbour_a_mask_spread_onto_and_keeps_the_ground():
+    rng = np.random.default_rng(0)
+    ground = torch.as_tensor(np.c_[rng.uniform(-4, 12, (600, 2)), rng.normal(-1.7, 0.02, 600)], dtype=torch.float32)
+    # Two car bodies above the wheels (below BOUND_GROUND over the road is ground), 1.5 m apart.
+    car = _block(rng, np.array([0.0, 0.0, -0.8]), np.array([4.0, 1.8, 1.0]), 400)
+    neighbour = _block(rng, np.array([5.5, 0.0, -0.8]), np.array([4.0, 1.8, 1.0]), 400)
+    points = torch.cat([ground, car, neighbour])
+    is_car = torch.arange(len(points)).ge(600) & torch.arange(len(points)).lt(1000)
+    is_neighbour = torch.arange(len(points)) >= 1000
+    near_ground = (points[:, 2] < -1.5) & (points[:, 0] > -3) & (points[:, 0] < 9) & (points[:, 1].abs() < 2)
+    mask = is_car | is_neighbour | near_ground  # spread over both cars and the road between
+    seeds = is_car & (points[:, 0] < -1.0)  # the carry holds the car's back half
+    drop = carry_bound(mask, seeds, points)
+    assert torch.equal(drop, is_neighbour)  # the neighbour goes, all of it; the car and the road stay
+    assert torch.equal(drop, _bound_reference(mask, seeds, points, BOUND_LINK, BOUND_GROUND, BOUND_PAD))
+    # Seeds on the neighbour keep it and drop the car; no seed at all (or no mask) drops nothing.
+    assert torch.equal(carry_bound(mask, is_neighbour & (points[:, 0] > 6), points), is_car)
+    assert not carry_bound(mask, torch.zeros_like(mask), points).any()
+    assert not carry_bound(torch.zeros_like(mask), seeds, points).any()
+    with pytest.raises(ValueError, match="carry_bound"):
+        carry_bound(mask[:-1], seeds, points)
+
+
+def test_carry_bound_matches_a_flood_fill_on_random_clouds():
+    rng = np.random.default_rng(1)
+    for trial in range(5):
+        points = torch.as_tensor(rng.uniform(-3, 3, (150, 3)) * np.array([1, 1, 0.3]), dtype=torch.float32)
+        mask = torch.as_tensor(rng.random(150) < 0.5)
+        seeds = torch.as_tensor(rng.random(150) < 0.05)
+        want = _bound_reference(mask, seeds, points, 0.6, 0.1, 0.5)
+        assert torch.equal(carry_bound(mask, seeds, points, link=0.6, ground=0.1, pad=0.5), want)

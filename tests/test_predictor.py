@@ -7,6 +7,7 @@ import torch
 
 from data_synth import SceneConfig, generate_sequence
 from sam4d_lite import mask_transfer
+from sam4d_lite.mask_carry import BOUND_GROUND
 from sam4d_lite.memory import MemoryBank
 from sam4d_lite.model import FrameInput, SAM4DLite
 from sam4d_lite.predictor import SAM4DPredictor
@@ -463,3 +464,57 @@ def test_still_geometry_anchors_an_image_only_prompt_on_the_points_its_mask_show
     pred.add_new_mask(state, 0, oid, f0.point_instance == oid, modality="pts")  # the anchor is set on image masks
     pred.add_new_mask(state, 0, oid, f0.instance_maps["FRONT"] == oid, modality="img")
     assert torch.equal(state.objects[oid].anchor[2], torch.as_tensor(f0.points[f0.point_instance == oid]))
+
+
+def test_cluster_bound_drops_a_neighbour_the_tracked_lidar_mask_spreads_onto(seq, monkeypatch):
+    """A car tracked from frame 0 whose decoded LiDAR mask on later frames spreads onto a second car
+    apart from it: with ``cluster_bound`` the second car's points are switched off (their logits at
+    most -10), the first car's and the prompted frame's are the decoder's."""
+    with pytest.raises(ValueError, match="cluster_bound"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), cluster_bound="yes")
+    assert not SAM4DPredictor(SAM4DLite(tiny_config(modalities=("pts",))), cluster_bound=True).cluster_bound
+    car_ids = {i.id for i in seq.instances if i.class_id == next(c.id for c in seq.classes if c.name == "car")}
+    frames = range(3)
+
+    def car_points(t, oid):
+        return seq.frames[t].point_instance == oid
+
+    a = max(car_ids, key=lambda oid: int(car_points(0, oid).sum()))
+    apart = [oid for oid in car_ids if oid != a and all(
+        car_points(t, oid).sum() >= 10 and np.linalg.norm(
+            seq.frames[t].points[car_points(t, oid)][:, None] - seq.frames[t].points[car_points(t, a)][None], axis=-1).min() > 2
+        for t in frames)]
+    b = max(apart, key=lambda oid: int(car_points(1, oid).sum()))
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config())
+    real = model.decode
+
+    def decode(frame, prompts, cond, **kw):  # car a on the prompted frame; a and b once tracked
+        out = real(frame, prompts, cond, **kw)
+        t = frame.frame_idx
+        on = torch.as_tensor(car_points(t, a) | (car_points(t, b) if t else False))
+        out.masks["pts"] = torch.where(on, 5.0, -5.0).expand_as(out.masks["pts"]).clone()
+        out.masks["img"] = torch.full_like(out.masks["img"], -5.0)  # no image seeds: the LiDAR carry alone
+        for m in out.object_score:
+            out.object_score[m] = torch.full_like(out.object_score[m], 3.0)
+        return out
+
+    monkeypatch.setattr(model, "decode", decode)
+    results = {}
+    for on in (False, True):
+        pred = SAM4DPredictor(model, cluster_bound=on)
+        state = pred.init_state(seq)
+        pred.add_new_points_or_box(state, 0, a, points=seq.frames[0].points[car_points(0, a)][:1], labels=[1],
+                                   modality="pts")
+        list(pred.propagate_in_video(state, max_frame_num_to_track=len(frames) - 1))
+        results[on] = state.objects[a].results
+    plain, bounded = results[False], results[True]
+    assert torch.equal(plain[0].logits["pts"], bounded[0].logits["pts"])  # the prompted frame: untouched
+    for t in frames[1:]:
+        lg, ref = bounded[t].logits["pts"].float(), plain[t].logits["pts"].float()
+        on_a, on_b = torch.as_tensor(car_points(t, a)), torch.as_tensor(car_points(t, b))
+        assert (ref[on_b] > 0).all()  # the neighbour: in the decoder's mask,
+        z = torch.as_tensor(seq.frames[t].points[:, 2])
+        body = on_b & (z > z[on_b].min() + 2 * BOUND_GROUND)  # (its lowest points count as ground and stay)
+        assert (lg[body] <= -10).all() and int(body.sum()) > 0.6 * int(on_b.sum())  # bounded off
+        assert torch.equal(lg[on_a], ref[on_a])  # the tracked car: as decoded

@@ -35,11 +35,9 @@ import itertools
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.sparse import coo_matrix, csr_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
+from scipy.sparse import csr_matrix
 
-from ..geometry import project
+from ..geometry import dbscan, project
 
 __all__ = ["FusedMasklet", "FusionConfig", "FusionResult", "dbscan", "fuse_masklets", "project_masklets",
            "select_main_cluster", "vote_rate"]
@@ -64,53 +62,6 @@ def vote_rate(voxel_ids: np.ndarray, in_mask: np.ndarray, num_voxels: int) -> np
     observed = np.bincount(v, minlength=num_voxels).astype(np.float64)
     mapped = np.bincount(v, weights=m.astype(np.float64), minlength=num_voxels)
     return np.divide(mapped, observed, out=np.zeros(num_voxels), where=observed > 0)
-
-
-def dbscan(points: np.ndarray, *, eps: float, min_samples: int, weights: np.ndarray | None = None) -> np.ndarray:
-    """DBSCAN (Ester et al., 1996): (n,) cluster labels, -1 for noise.
-
-    A point is a core point when the weight of its ``eps``-neighbourhood (itself included) is at
-    least ``min_samples``; clusters are the connected components of core points, and a border
-    point joins the cluster of its lowest-index core neighbour. Clusters are numbered in order of
-    their lowest-index point, so the labels are deterministic.
-
-    Arguments:
-      points: (n, d) positions.
-      eps: neighbourhood radius.
-      min_samples: neighbourhood weight of a core point.
-      weights: (n,) weight of each point (a BEV cell standing for several voxels); default 1.
-    """
-    X = np.asarray(points, np.float64)
-    n = len(X)
-    if not eps > 0:
-        raise ValueError(f"eps must be > 0, got {eps!r}")
-    if min_samples < 1:
-        raise ValueError(f"min_samples must be >= 1, got {min_samples!r}")
-    if n == 0:
-        return np.zeros(0, np.int64)
-    w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
-    pairs = cKDTree(X).query_pairs(eps, output_type="ndarray")
-    i, j = (pairs[:, 0], pairs[:, 1]) if len(pairs) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
-    density = w + np.bincount(i, weights=w[j], minlength=n) + np.bincount(j, weights=w[i], minlength=n)
-    core = density >= min_samples
-    cc = core[i] & core[j]
-    graph = coo_matrix((np.ones(int(cc.sum())), (i[cc], j[cc])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    labels = np.where(core, comp, -1)
-    # border points: the lowest-index core neighbour
-    ii, jj = np.concatenate([i, j]), np.concatenate([j, i])
-    b = ~core[ii] & core[jj]
-    if b.any():
-        order = np.lexsort((jj[b], ii[b]))
-        bi, bj = ii[b][order], jj[b][order]
-        first = np.unique(bi, return_index=True)[1]
-        labels[bi[first]] = labels[bj[first]]
-    # renumber by lowest-index member
-    out = np.full(n, -1, np.int64)
-    seen: dict[int, int] = {}
-    for k in np.flatnonzero(labels >= 0):
-        out[k] = seen.setdefault(int(labels[k]), len(seen))
-    return out
 
 
 def select_main_cluster(xy: np.ndarray, rates: np.ndarray, *, eps: float, min_samples: int) -> np.ndarray:
