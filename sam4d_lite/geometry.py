@@ -315,7 +315,10 @@ def dbscan(points: np.ndarray, *, eps: float, min_samples: int, weights: np.ndar
         labels[bi[first]] = labels[bj[first]]
     # renumber by lowest-index member
     out = np.full(n, -1, np.int64)
-    seen: dict[int, int] = {}
-    for k in np.flatnonzero(labels >= 0):
-        out[k] = seen.setdefault(int(labels[k]), len(seen))
+    member = labels >= 0
+    if member.any():
+        comps, first = np.unique(labels[member], return_index=True)
+        rank = np.empty(len(comps), np.int64)
+        rank[np.argsort(first)] = np.arange(len(comps))
+        out[member] = rank[np.searchsorted(comps, labels[member])]
     return out

@@ -248,6 +248,9 @@ def test_dbscan_matches_open3d():
     # the same partition, up to the numbering
     pairs = {(a, b) for a, b in zip(ours, theirs) if a >= 0}
     assert len(pairs) == len({a for a, _ in pairs}) == len({b for _, b in pairs})
+    # numbered in order of each cluster's lowest-index point
+    firsts = [int(np.flatnonzero(ours == k)[0]) for k in range(ours.max() + 1)]
+    assert firsts == sorted(firsts) and set(ours[ours >= 0]) == set(range(ours.max() + 1))
 
 
 def test_main_cluster_is_the_highest_mean_vote_rate():
