@@ -336,4 +336,22 @@ def my_mask_points(mask, points, K, camera_to_lidar):
 
 check("mask_points", my_mask_points)
 
+# %% Exercise 5: a bound on a tracked LiDAR mask. The decoder's mask of a tracked car spreads onto
+# an untracked car that comes alongside (they share stride-16 tokens), and the carry then keeps the
+# spread for good. The scan itself says where one surface ends: the predictor (`cluster_bound`,
+# on by default) keeps only the mask's points on clusters its carry (the seeds) reaches. Complete
+# `my_carry_bound(mask, seeds, points)` -> (N,) bool, the mask's points to switch off: take the
+# scan's points inside the bird's-eye box of the mask and the seeds grown by 1 m, leave out the
+# ground (below their 10th-percentile height + 0.3 m), link the rest into clusters (two points
+# within 0.5 m are one surface: `geometry.dbscan(p, eps=0.5, min_samples=1)`), and return the mask's
+# points on clusters that hold no seed; nothing when no cluster holds one. On the dev split this
+# took the first-frame mask row from 70.5 / 74.4 to 71.1 / 75.7 (image / LiDAR mIoU).
+
+
+def my_carry_bound(mask, seeds, points):
+    raise NotImplementedError
+
+
+check("carry_bound", my_carry_bound)
+
 nb.finish(args)

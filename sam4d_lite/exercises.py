@@ -391,7 +391,7 @@ def _register_all() -> None:
     from . import geometry, metrics, sparse, train, umpe
     from .geometry import lift, project, relative_pose
     from .guided_upsampling import box_mean
-    from .mask_carry import ego_sources, mask_points
+    from .mask_carry import carry_bound, ego_sources, mask_points
     from .mcma import align_memory as _align_memory
     from .memory import MemoryBank, MemoryEntry
     from .model import camera_to_model_pixels
@@ -829,6 +829,65 @@ def _register_all() -> None:
                             "from 0.5 m in front of the near surface (0.1 quantile of the depths) to 4 m behind it"),
                 (behind_too, "points behind the camera (z <= 0.1) project into the image too (x / z keeps its "
                              "value when both change sign): they are not in view, keep only z > 0.1"),
+            ),
+        )
+    )
+
+    def bound_inputs(rng, trial):
+        """A road, a tracked car and a neighbour 1-2.5 m ahead of it. The tracked mask is patchy
+        (two pieces of the car with its middle missing) and has spread onto the neighbour and the
+        road; the seeds (the carry) hold the car's back. Every third trial the seeds lie on the
+        road alone (a carry slid onto the ground): nothing may go then."""
+        n_road, n_car = (60, 150) if trial == 0 else (int(rng.integers(200, 600)), int(rng.integers(200, 500)))
+        road = np.c_[rng.uniform(-4, 12, (n_road, 2)) * [1, 0.5], rng.normal(-1.7, 0.02, n_road)]
+        gap = rng.uniform(1.0, 2.5)
+
+        def car(x):  # a body above the wheels, 4 x 1.8 x 1 m
+            return np.c_[x + rng.uniform(-2, 2, n_car), rng.uniform(-0.9, 0.9, n_car), rng.uniform(-1.3, -0.3, n_car)]
+
+        points = np.concatenate([road, car(0.0), car(4 + gap)])
+        kind = np.repeat([0, 1, 2], [n_road, n_car, n_car])  # road, car, neighbour
+        x = points[:, 0]
+        mask = ((kind == 1) & (np.abs(x) > 0.8)) | (kind == 2) | ((kind == 0) & (x > -2) & (x < 6 + gap))
+        seeds = (kind == 0) & (x < -2.5) if trial % 3 == 2 else (kind == 1) & (x < -1.2)
+        order = rng.permutation(len(points))
+        return tuple(torch.from_numpy(a[order]) for a in (mask, seeds, points.astype(np.float32))), {}
+
+    def with_the_ground(mask, seeds, points):
+        return carry_bound(mask, seeds, points, ground=-np.inf)
+
+    def mask_clusters_only(mask, seeds, points):
+        """Session 14's first try: cluster only the mask's and the seeds' own points."""
+        drop = torch.zeros_like(mask)
+        sel = np.flatnonzero((mask | seeds).numpy())
+        p = points.double().numpy()
+        z = p[:, 2]
+        sel = sel[z[sel] >= np.percentile(z[sel], 10) + 0.3]
+        if not len(sel):
+            return drop
+        lab = geometry.dbscan(p[sel], eps=0.5, min_samples=1)
+        kept = np.zeros(lab.max() + 1, bool)
+        kept[lab[seeds.numpy()[sel]]] = True
+        if kept.any():
+            drop[torch.from_numpy(sel[~kept[lab] & mask.numpy()[sel]])] = True
+        return drop
+
+    register(
+        Exercise(
+            "carry_bound",
+            carry_bound,
+            bound_inputs,
+            notebook="04_mcma",
+            summary="carry_bound(mask (N,) bool, seeds (N,) bool, points (N,3)) -> (N,) bool: the mask's points "
+            "to switch off: those on clusters (single linkage at 0.5 m) of the scan's points within 1 m "
+            "(bird's-eye box) of the mask and the seeds, less the ground (below their 10th-percentile height "
+            "+ 0.3 m), that hold no seed; nothing when no cluster holds one",
+            mistakes=(
+                (with_the_ground, "the road links every car to every other: leave the ground (below the crop's "
+                                  "10th-percentile height + 0.3 m) out of the clusters"),
+                (mask_clusters_only, "clustering only the mask's own points splits a patchy mask into pieces and "
+                                     "drops the pieces away from the seeds: cluster all the scan's points around "
+                                     "the mask, so the unmasked middle of the car links its two pieces"),
             ),
         )
     )

@@ -28,6 +28,7 @@ def test_the_notebooks_exercises_are_registered():
         "align_memory",
         "ego_sources",
         "mask_points",
+        "carry_bound",
         "model_pixels",
         "box_mean",
         "focal_loss",
