@@ -214,7 +214,8 @@ class SAM4DPredictor:
         image / LiDAR mIoU: dev 70.5 / 74.4 -> 71.1 / 75.7, val 70.3 / 69.3 -> 71.8 / 72.0;
         without the image mask's seeds dev 70.5 / 73.3, val 71.7 / 70.6 (a LiDAR carry that lay on
         a neighbour while the object had no points kept the neighbour and dropped the object);
-        linking at 0.35 or 0.7 m instead of 0.5: within 0.2.
+        linking at 0.35 or 0.7 m instead of 0.5: within 0.2. Costs ~10 ms per frame for one object
+        (``bench/predictor.py``: 175 -> 184 ms; a close car's dense points up to 80 ms alone).
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
