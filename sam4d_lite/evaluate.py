@@ -730,6 +730,10 @@ numbers of this run. What to keep in mind when reading them:
   that its carry reaches, in the LiDAR or moved across from the image
   (`SAM4DPredictor(cluster_bound=...)`, `evaluate --no-cluster-bound` for the decoder's): a tracked
   mask spreads onto an untracked car that comes alongside, and the carry then keeps the spread.
+  On the same clusters, it takes the rest of each one it holds at least half of
+  (`SAM4DPredictor(cluster_fill=...)`, `evaluate --no-cluster-fill`): the decoder leaves holes where
+  the image says nothing, most of all in a car entering the camera's view at the image's edge,
+  and those points are the ones that tell the image where the car is.
   Last, the predictor runs the model at 1.25x the side it was trained at (`test_image_size`: the
   full model and camera-only at 320 px on the 256 px camera, the low-resolution model at 240),
   which gives every object more tokens and mask cells; `evaluate --image-size 256` runs the
@@ -777,7 +781,8 @@ def build_predictor(checkpoint: str | None, variant: str, device: str, carry_war
                     **predictor_kwargs):
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
     (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``carry_blend``,
-    ``lidar_support``, ``lift_clicks``, ``still_geometry``, ``cluster_bound``, ``image_size``); ``carry_warp``
+    ``lidar_support``, ``lift_clicks``, ``still_geometry``, ``cluster_bound``, ``cluster_fill``,
+    ``image_size``); ``carry_warp``
     overrides the config's."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
@@ -801,7 +806,7 @@ def _predictor(args, checkpoint: str | None, variant: str):
                            cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
                            lidar_support=args.lidar_support, lift_clicks=not args.no_lift_clicks,
                            still_geometry=args.still_geometry, cluster_bound=args.cluster_bound,
-                           image_size=args.image_size, carry_warp=args.carry_warp)
+                           cluster_fill=args.cluster_fill, image_size=args.image_size, carry_warp=args.carry_warp)
 
 
 def evaluate(args) -> dict:
@@ -879,6 +884,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-cluster-bound", dest="cluster_bound", action="store_false",
                    help="keep a tracked LiDAR mask's points on surfaces its carry does not reach "
                         "(SAM4DPredictor(cluster_bound=False): the decoder's masks)")
+    p.add_argument("--no-cluster-fill", dest="cluster_fill", action="store_false",
+                   help="do not complete a tracked LiDAR mask over the rest of the surfaces it mostly holds "
+                        "(SAM4DPredictor(cluster_fill=False): the decoder's masks)")
     p.add_argument("--no-lift-clicks", action="store_true",
                    help="do not add an image click's LiDAR point as a LiDAR click (the paper's predictor)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,

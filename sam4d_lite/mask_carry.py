@@ -354,39 +354,58 @@ def mask_width(mask: np.ndarray | torch.Tensor) -> float:
     return float(w.float().median()) if len(w) else 0.0
 
 
-# cluster_bound (SAM4DPredictor): a tracked LiDAR mask keeps only the clusters of points its carry reaches.
+# cluster_bound / cluster_fill (SAM4DPredictor): a tracked LiDAR mask is cut back to the clusters
+# of points its carry reaches, and completed over the clusters it mostly holds.
 BOUND_LINK = 0.5  # metres: two points closer than this are one surface (64 beams sample a car every ~0.2 m at 30 m)
 BOUND_GROUND = 0.3  # metres above the crop's ground (its 10th-percentile height): left out of the clusters
 BOUND_PAD = 1.0  # metres around the mask and its seeds, in bird's-eye view, that the clusters are built over
+# A seeded cluster the mask holds at least this share of is the object's surface, all of it.
+# Semi-supervised, first-frame mask, image / LiDAR mIoU on dev: 0.3 72.4 / 77.9, 0.5 72.4 / 78.0,
+# 0.7 72.5 / 76.8 (without the fill 71.1 / 75.7).
+FILL_SHARE = 0.5
 
 
-def carry_bound(mask: torch.Tensor, seeds: torch.Tensor, points: torch.Tensor, link: float = BOUND_LINK,
-                ground: float = BOUND_GROUND, pad: float = BOUND_PAD) -> torch.Tensor:
-    """The points of a tracked LiDAR ``mask`` (N,) bool that lie on a surface none of ``seeds`` (N,)
-    bool touches: (N,) bool, to be switched off. ``points`` (N, 3) the scan.
+def bound_clusters(mask: torch.Tensor, seeds: torch.Tensor, points: torch.Tensor, link: float = BOUND_LINK,
+                   ground: float = BOUND_GROUND, pad: float = BOUND_PAD,
+                   fill_share: float = FILL_SHARE) -> tuple[torch.Tensor, torch.Tensor]:
+    """A tracked LiDAR ``mask`` (N,) bool checked against the surfaces of the scan ``points`` (N, 3)
+    that ``seeds`` (N,) bool touch. Returns ``(drop, fill)``, both (N,) bool: the mask's points on
+    a surface no seed touches (to switch off), and the points the mask lacks on a seeded surface it
+    holds at least ``fill_share`` of (to switch on).
 
     The surfaces: the scan's points within ``pad`` of the mask and the seeds (bird's-eye box),
     less the ground (``ground`` above their 10th-percentile height), linked into clusters by
-    ``link`` (``geometry.dbscan`` with one point a core, single linkage). A cluster holding a
-    seed stays; the mask's points on the others go. Ground points are never dropped (they link
-    everything, and the decoder's mask rarely spreads over the road alone). Nothing goes when no
-    cluster holds a seed: the seeds are not on the object then, the decoder may be.
+    ``link`` (``geometry.dbscan`` with one point a core, single linkage). Ground points are never
+    dropped or filled (they link everything, and the decoder's mask rarely spreads over the road
+    alone). Nothing changes when no cluster holds a seed: the seeds are not on the object then,
+    the decoder may be.
 
-    Why: a tracked mask spreads onto an untracked car that comes alongside (the two touch in the
-    decoder's stride-16 tokens, not in the scan), and once it has, the carry holds both and the
-    spread is kept for good (dev, semi mask: 11 of 72 objects with a LiDAR mask over 3x their
+    Why the drop: a tracked mask spreads onto an untracked car that comes alongside (the two touch
+    in the decoder's stride-16 tokens, not in the scan), and once it has, the carry holds both and
+    the spread is kept for good (dev, semi mask: 11 of 72 objects with a LiDAR mask over 3x their
     true points on some frame). The seeds are what the previous frame said the object is: its
     carried LiDAR mask and its carried image mask moved into the LiDAR (``image_to_lidar``), so a
     LiDAR carry that lay on a neighbour while the object had no points does not lock that
     neighbour in. A disc around the carried mask's centre was tried first: the ego-motion carry
     lags a moving car, and the disc cut it (``docs/HISTORY.md``).
+
+    Why the fill: the decoder leaves holes in a car it tracks well, and the holes it leaves are
+    where the image mask says nothing, most of all the few points of a car entering the camera's
+    view at the image's edge. Those points are what would tell the image where the car is
+    (``mask_transfer.lidar_support``, ``cross_pickup``): dev 10:74, a car beside the ego, kept
+    its LiDAR mask at 0.9 while the image mask was lost for good. A cluster is one surface, so a
+    mask holding most of one holds an object, and the rest of the cluster is that object too,
+    unless a neighbour touches it (a parked car and a pole at its bumper are one cluster; the
+    pole then joins the car).
     """
     if mask.shape != seeds.shape or mask.shape != points.shape[:1]:
-        raise ValueError(f"carry_bound: mask {tuple(mask.shape)}, seeds {tuple(seeds.shape)} and points "
+        raise ValueError(f"bound_clusters: mask {tuple(mask.shape)}, seeds {tuple(seeds.shape)} and points "
                          f"{tuple(points.shape)} must all have one entry per point")
-    drop = torch.zeros_like(mask)
+    if not 0 < fill_share <= 1:
+        raise ValueError(f"bound_clusters: fill_share must be in (0, 1], got {fill_share!r}")
+    drop, fill = torch.zeros_like(mask), torch.zeros_like(mask)
     if int(mask.sum()) < 2 or not bool(seeds.any()):
-        return drop
+        return drop, fill
     p = points.detach().cpu().double().numpy()
     m, s = mask.cpu().numpy(), seeds.cpu().numpy()
     both = p[m | s, :2]
@@ -395,15 +414,27 @@ def carry_bound(mask: torch.Tensor, seeds: torch.Tensor, points: torch.Tensor, l
     z = p[crop, 2]
     crop = crop[z >= np.percentile(z, 10) + ground]
     if not len(crop):
-        return drop
+        return drop, fill
     lab = dbscan(p[crop], eps=link, min_samples=1)
-    kept = np.zeros(int(lab.max()) + 1, bool)
-    kept[lab[s[crop]]] = True
-    if not kept.any():
-        return drop
-    out = crop[~kept[lab] & m[crop]]
-    drop[torch.as_tensor(out, dtype=torch.long, device=drop.device)] = True
-    return drop
+    n = int(lab.max()) + 1
+    seeded = np.zeros(n, bool)
+    seeded[lab[s[crop]]] = True
+    if not seeded.any():
+        return drop, fill
+    in_mask = m[crop]
+    held = np.bincount(lab, weights=in_mask, minlength=n) >= fill_share * np.bincount(lab, minlength=n)
+    dev = drop.device
+    drop[torch.as_tensor(crop[~seeded[lab] & in_mask], dtype=torch.long, device=dev)] = True
+    fill[torch.as_tensor(crop[(seeded & held)[lab] & ~in_mask], dtype=torch.long, device=dev)] = True
+    return drop, fill
+
+
+def carry_bound(mask: torch.Tensor, seeds: torch.Tensor, points: torch.Tensor, link: float = BOUND_LINK,
+                ground: float = BOUND_GROUND, pad: float = BOUND_PAD) -> torch.Tensor:
+    """The points of a tracked LiDAR ``mask`` (N,) bool that lie on a surface none of ``seeds`` (N,)
+    bool touches: (N,) bool, to be switched off; ``points`` (N, 3) the scan. The ``drop`` half of
+    ``bound_clusters``, which says what the surfaces are and why."""
+    return bound_clusters(mask, seeds, points, link, ground, pad)[0]
 
 
 def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, torch.Tensor],

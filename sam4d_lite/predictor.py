@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
-from .mask_carry import carry_bound, mask_points, mask_width, still_mask
+from .mask_carry import bound_clusters, mask_points, mask_width, still_mask
 from .mask_transfer import MIN_SOURCE, holds_object, holds_objects, lidar_support, lift_clicks, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
@@ -81,6 +81,9 @@ STILL_LOGIT = 5.0  # what a still object's moved mask gives its returned logits 
 # also replaced a car half out of view at the image's edge (0.87 -> 0.66) and a cone (0.95 -> 0.91);
 # 1.5 cells: dev 70.5, val 70.2; 2 cells: dev 68.6.
 STILL_THIN = 1.0
+# A point cluster_fill adds to a tracked LiDAR mask gets a logit of at least this (p = 0.73): inside
+# the mask, carried and remembered as the decoder's less sure points are.
+FILL_LOGIT = 1.0
 
 
 @dataclass
@@ -216,6 +219,15 @@ class SAM4DPredictor:
         a neighbour while the object had no points kept the neighbour and dropped the object);
         linking at 0.35 or 0.7 m instead of 0.5: within 0.2. Costs ~10 ms per frame for one object
         (``bench/predictor.py``: 175 -> 184 ms; a close car's dense points up to 80 ms alone).
+      cluster_fill: in the same step, on the same clusters, a tracked LiDAR mask that holds at least
+        ``mask_carry.FILL_SHARE`` of a seeded cluster takes the rest of it, at a logit of at least
+        ``FILL_LOGIT`` (``mask_carry.bound_clusters``; our addition, on by default). The decoder's
+        holes in a well-tracked car are where the image says nothing, most of all the points of a
+        car entering the camera's view, and those are the points that tell the image where the car
+        is (``lidar_support``, ``cross_pickup``). Semi-supervised, first-frame mask, image / LiDAR
+        mIoU: dev 71.1 / 75.7 -> 72.4 / 78.0, val 71.8 / 72.0 -> 72.7 / 74.8 (dev 0:74, a car
+        entering the image at its edge: 0.15 / 0.70 -> 0.84 / 0.95). Loses where a neighbour touches
+        the object (dev 0:66, a parked car and the object at its side: LiDAR 0.90 -> 0.76).
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
@@ -228,7 +240,7 @@ class SAM4DPredictor:
                  non_overlap: bool | str = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
                  cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
                  lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, still_geometry: bool = True,
-                 cluster_bound: bool = True, image_size: int | None = None):
+                 cluster_bound: bool = True, cluster_fill: bool = True, image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -257,6 +269,9 @@ class SAM4DPredictor:
         if not isinstance(cluster_bound, (bool, np.bool_)):
             raise ValueError(f"cluster_bound must be a bool, got {cluster_bound!r}")
         self.cluster_bound = bool(cluster_bound) and both
+        if not isinstance(cluster_fill, (bool, np.bool_)):
+            raise ValueError(f"cluster_fill must be a bool, got {cluster_fill!r}")
+        self.cluster_fill = bool(cluster_fill) and both
         self.lift_clicks = bool(lift_clicks) and both
         cfg = model.config
         self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
@@ -612,11 +627,12 @@ class SAM4DPredictor:
         return again
 
     def _bound_lidar(self, frame: FrameFeatures, out: TrackOutput, carried: list[ObjectPrompt | None]) -> None:
-        """``cluster_bound``: each tracked LiDAR mask less its points on surfaces its carry does not
-        reach (``mask_carry.carry_bound``), those lowered to at most -10 as ``non_overlapping``
-        lowers a lost point; in place. The seeds: the carried LiDAR mask's points and the carried
-        image mask moved into the LiDAR; an object with fewer than ``MIN_SOURCE`` of them, or
-        judged absent from the LiDAR, keeps its mask."""
+        """``cluster_bound`` and ``cluster_fill``: each tracked LiDAR mask less its points on surfaces
+        its carry does not reach, lowered to at most -10 as ``non_overlapping`` lowers a lost point,
+        and plus the rest of the surfaces it mostly holds, raised to at least ``FILL_LOGIT``
+        (``mask_carry.bound_clusters``); in place. The seeds: the carried LiDAR mask's points and
+        the carried image mask moved into the LiDAR; an object with fewer than ``MIN_SOURCE`` of
+        them, or judged absent from the LiDAR, keeps its mask."""
         for b, c in enumerate(carried):
             if c is None or float(out.object_score["pts"][b]) <= 0:
                 continue
@@ -627,8 +643,11 @@ class SAM4DPredictor:
             if int(seeds.sum()) < MIN_SOURCE:
                 continue
             lg = out.masks["pts"][b]
-            drop = carry_bound(lg > 0, seeds, frame.points)
-            lg[drop] = lg[drop].clamp(max=-10.0)
+            drop, fill = bound_clusters(lg > 0, seeds, frame.points)
+            if self.cluster_bound:
+                lg[drop] = lg[drop].clamp(max=-10.0)
+            if self.cluster_fill:
+                lg[fill] = lg[fill].clamp(min=FILL_LOGIT)
 
     def _add_lidar_support(self, frame: FrameFeatures, out: TrackOutput) -> None:
         """``lidar_support``: the image logits of the objects present in both modalities, whose LiDAR
@@ -675,7 +694,7 @@ class SAM4DPredictor:
                 out = self.model.decode(frame, prompts, cond)
                 if self.cross_refine:
                     out = self._cross_refine(frame, out, cond)
-                if self.cluster_bound:
+                if self.cluster_bound or self.cluster_fill:
                     self._bound_lidar(frame, out, prompts)
                 if self.lidar_support:
                     self._add_lidar_support(frame, out)

@@ -10,6 +10,8 @@ from sam4d_lite.mask_carry import (
     BOUND_GROUND,
     BOUND_LINK,
     BOUND_PAD,
+    FILL_SHARE,
+    bound_clusters,
     carry_bound,
     carry_points,
     carry_prompts,
@@ -348,8 +350,10 @@ def test_mask_points_keeps_the_surface_a_mask_shows_and_not_the_wall_behind():
     assert mask_width(rect) == 3.0
 
 
-def _bound_reference(mask, seeds, points, link, ground, pad):
-    """carry_bound's written rule as a plain flood fill over the cropped, non-ground points."""
+def _clusters_reference(mask, seeds, points, link, ground, pad, share=FILL_SHARE):
+    """bound_clusters' written rule with plain loops: flood-fill clusters over the cropped, non-ground
+    points; drop the mask's points on unseeded clusters, fill the rest of the seeded ones it holds
+    at least ``share`` of; nothing when no cluster has a seed."""
     p = points.double()
     both = p[mask | seeds, :2]
     lo, hi = both.min(0).values - pad, both.max(0).values + pad
@@ -357,19 +361,28 @@ def _bound_reference(mask, seeds, points, link, ground, pad):
     z = p[crop, 2].numpy()
     level = np.percentile(z, 10) + ground
     crop = [i for i in crop if float(p[i, 2]) >= level]
-    reached = {i for i in crop if bool(seeds[i])}
-    todo = list(reached)
-    while todo:
-        i = todo.pop()
-        for j in crop:
-            if j not in reached and float((p[i] - p[j]).norm()) <= link:
-                reached.add(j)
-                todo.append(j)
-    drop = torch.zeros_like(mask)
-    if reached:
-        for i in crop:
-            drop[i] = bool(mask[i]) and i not in reached
-    return drop
+    clusters, left = [], set(crop)
+    while left:
+        members, todo = set(), [left.pop()]
+        while todo:
+            i = todo.pop()
+            members.add(i)
+            near = [j for j in left if float((p[i] - p[j]).norm()) <= link]
+            left.difference_update(near)
+            todo.extend(near)
+        clusters.append(members)
+    drop, fill = torch.zeros_like(mask), torch.zeros_like(mask)
+    seeded = [c for c in clusters if any(bool(seeds[i]) for i in c)]
+    if not seeded:
+        return drop, fill
+    for c in clusters:
+        held = sum(bool(mask[i]) for i in c) >= share * len(c)
+        for i in c:
+            if c in seeded and held and not mask[i]:
+                fill[i] = True
+            if c not in seeded and mask[i]:
+                drop[i] = True
+    return drop, fill
 
 
 def _block(rng, centre, size, n):
@@ -390,20 +403,48 @@ def test_carry_bound_drops_the_neighbour_a_mask_spread_onto_and_keeps_the_ground
     seeds = is_car & (points[:, 0] < -1.0)  # the carry holds the car's back half
     drop = carry_bound(mask, seeds, points)
     assert torch.equal(drop, is_neighbour)  # the neighbour goes, all of it; the car and the road stay
-    assert torch.equal(drop, _bound_reference(mask, seeds, points, BOUND_LINK, BOUND_GROUND, BOUND_PAD))
+    assert torch.equal(drop, _clusters_reference(mask, seeds, points, BOUND_LINK, BOUND_GROUND, BOUND_PAD)[0])
     # Seeds on the neighbour keep it and drop the car; no seed at all (or no mask) drops nothing.
     assert torch.equal(carry_bound(mask, is_neighbour & (points[:, 0] > 6), points), is_car)
     assert not carry_bound(mask, torch.zeros_like(mask), points).any()
     assert not carry_bound(torch.zeros_like(mask), seeds, points).any()
-    with pytest.raises(ValueError, match="carry_bound"):
+    with pytest.raises(ValueError, match="bound_clusters"):
         carry_bound(mask[:-1], seeds, points)
 
 
-def test_carry_bound_matches_a_flood_fill_on_random_clouds():
+def test_bound_clusters_matches_a_flood_fill_on_random_clouds():
     rng = np.random.default_rng(1)
+    filled = dropped = 0
     for trial in range(5):
         points = torch.as_tensor(rng.uniform(-3, 3, (150, 3)) * np.array([1, 1, 0.3]), dtype=torch.float32)
         mask = torch.as_tensor(rng.random(150) < 0.5)
         seeds = torch.as_tensor(rng.random(150) < 0.05)
-        want = _bound_reference(mask, seeds, points, 0.6, 0.1, 0.5)
-        assert torch.equal(carry_bound(mask, seeds, points, link=0.6, ground=0.1, pad=0.5), want)
+        share = (0.3, 0.5, 0.9, 1.0, 0.5)[trial]
+        drop, fill = _clusters_reference(mask, seeds, points, 0.6, 0.1, 0.5, share)
+        assert torch.equal(carry_bound(mask, seeds, points, link=0.6, ground=0.1, pad=0.5), drop)
+        got = bound_clusters(mask, seeds, points, link=0.6, ground=0.1, pad=0.5, fill_share=share)
+        assert torch.equal(got[0], drop) and torch.equal(got[1], fill)
+        filled, dropped = filled + int(fill.sum()), dropped + int(drop.sum())
+    assert filled and dropped, "an empty fill or drop in every trial would make this vacuous"
+
+
+def test_bound_clusters_fills_the_hole_in_a_car_and_nothing_it_holds_little_of():
+    """A tracked car whose mask lacks its front third (where the camera's view starts, say): the
+    hole is filled. A second car the carry also reaches but the mask holds a fifth of stays as it
+    is, and so does the road under both."""
+    rng = np.random.default_rng(2)
+    ground = torch.as_tensor(np.c_[rng.uniform(-4, 12, (600, 2)), rng.normal(-1.7, 0.02, 600)], dtype=torch.float32)
+    car = _block(rng, np.array([0.0, 0.0, -0.8]), np.array([4.0, 1.8, 1.0]), 400)
+    other = _block(rng, np.array([6.0, 0.0, -0.8]), np.array([4.0, 1.8, 1.0]), 400)
+    points = torch.cat([ground, car, other])
+    idx = torch.arange(len(points))
+    is_car, is_other = (idx >= 600) & (idx < 1000), idx >= 1000
+    hole = is_car & (points[:, 0] > 0.7)
+    mask = (is_car & ~hole) | (is_other & (points[:, 0] < 4.8))
+    seeds = (is_car & (points[:, 0] < -1.0)) | (is_other & (points[:, 0] < 4.5))
+    assert 0.1 < float(mask[is_other].float().mean()) < 0.3 and int(hole.sum()) > 50
+    drop, fill = bound_clusters(mask, seeds, points)
+    assert torch.equal(fill, hole) and not drop.any()
+    assert torch.equal(fill, _clusters_reference(mask, seeds, points, BOUND_LINK, BOUND_GROUND, BOUND_PAD)[1])
+    with pytest.raises(ValueError, match="fill_share"):
+        bound_clusters(mask, seeds, points, fill_share=0.0)

@@ -10,7 +10,7 @@ from sam4d_lite import mask_transfer
 from sam4d_lite.mask_carry import BOUND_GROUND
 from sam4d_lite.memory import MemoryBank
 from sam4d_lite.model import FrameInput, SAM4DLite
-from sam4d_lite.predictor import SAM4DPredictor
+from sam4d_lite.predictor import FILL_LOGIT, SAM4DPredictor
 from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
 from sam4d_lite.train import tiny_config
 
@@ -485,30 +485,9 @@ def test_cluster_bound_drops_a_neighbour_the_tracked_lidar_mask_spreads_onto(seq
             seq.frames[t].points[car_points(t, oid)][:, None] - seq.frames[t].points[car_points(t, a)][None], axis=-1).min() > 2
         for t in frames)]
     b = max(apart, key=lambda oid: int(car_points(1, oid).sum()))
-    torch.manual_seed(0)
-    model = SAM4DLite(tiny_config())
-    real = model.decode
-
-    def decode(frame, prompts, cond, **kw):  # car a on the prompted frame; a and b once tracked
-        out = real(frame, prompts, cond, **kw)
-        t = frame.frame_idx
-        on = torch.as_tensor(car_points(t, a) | (car_points(t, b) if t else False))
-        out.masks["pts"] = torch.where(on, 5.0, -5.0).expand_as(out.masks["pts"]).clone()
-        out.masks["img"] = torch.full_like(out.masks["img"], -5.0)  # no image seeds: the LiDAR carry alone
-        for m in out.object_score:
-            out.object_score[m] = torch.full_like(out.object_score[m], 3.0)
-        return out
-
-    monkeypatch.setattr(model, "decode", decode)
-    results = {}
-    for on in (False, True):
-        pred = SAM4DPredictor(model, cluster_bound=on)
-        state = pred.init_state(seq)
-        pred.add_new_points_or_box(state, 0, a, points=seq.frames[0].points[car_points(0, a)][:1], labels=[1],
-                                   modality="pts")
-        list(pred.propagate_in_video(state, max_frame_num_to_track=len(frames) - 1))
-        results[on] = state.objects[a].results
-    plain, bounded = results[False], results[True]
+    # The decoder: car a on the prompted frame; a and b once tracked.
+    model = _scripted_lidar_decoder(monkeypatch, lambda t: car_points(t, a) | (car_points(t, b) if t else False))
+    plain, bounded = (_track_lidar(model, seq, a, len(frames), cluster_bound=on, cluster_fill=False) for on in (False, True))
     assert torch.equal(plain[0].logits["pts"], bounded[0].logits["pts"])  # the prompted frame: untouched
     for t in frames[1:]:
         lg, ref = bounded[t].logits["pts"].float(), plain[t].logits["pts"].float()
@@ -518,3 +497,68 @@ def test_cluster_bound_drops_a_neighbour_the_tracked_lidar_mask_spreads_onto(seq
         body = on_b & (z > z[on_b].min() + 2 * BOUND_GROUND)  # (its lowest points count as ground and stay)
         assert (lg[body] <= -10).all() and int(body.sum()) > 0.6 * int(on_b.sum())  # bounded off
         assert torch.equal(lg[on_a], ref[on_a])  # the tracked car: as decoded
+
+
+def _scripted_lidar_decoder(monkeypatch, on_points):
+    """A tiny model whose decoder returns, on frame t, the LiDAR mask ``on_points(t)`` (N,) bool as
+    logits +-5, an empty image mask (no image seeds: the LiDAR carry alone) and present scores."""
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config())
+    real = model.decode
+
+    def decode(frame, prompts, cond, **kw):
+        out = real(frame, prompts, cond, **kw)
+        on = torch.as_tensor(on_points(frame.frame_idx))
+        out.masks["pts"] = torch.where(on, 5.0, -5.0).expand_as(out.masks["pts"]).clone()
+        out.masks["img"] = torch.full_like(out.masks["img"], -5.0)
+        for m in out.object_score:
+            out.object_score[m] = torch.full_like(out.object_score[m], 3.0)
+        return out
+
+    monkeypatch.setattr(model, "decode", decode)
+    return model
+
+
+def _track_lidar(model, seq, oid, frames, **rules):
+    """Object ``oid`` clicked once in the LiDAR on frame 0 and tracked over ``frames`` frames with the
+    predictor ``rules``: its results per frame."""
+    pred = SAM4DPredictor(model, **rules)
+    state = pred.init_state(seq)
+    f0 = seq.frames[0]
+    pred.add_new_points_or_box(state, 0, oid, points=f0.points[f0.point_instance == oid][:1], labels=[1], modality="pts")
+    list(pred.propagate_in_video(state, max_frame_num_to_track=frames - 1))
+    return state.objects[oid].results
+
+
+def test_cluster_fill_completes_a_hole_the_decoder_leaves_in_a_tracked_car(seq, monkeypatch):
+    """The decoder leaves out the far third of a tracked car's points (along its length) on every
+    tracked frame. With ``cluster_fill`` those points come back, at a logit of at least
+    ``FILL_LOGIT``; without it they stay out; no other car's points come in either way."""
+    with pytest.raises(ValueError, match="cluster_fill"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), cluster_fill=1)
+    car = next(c.id for c in seq.classes if c.name == "car")
+    cars = [i.id for i in seq.instances if i.class_id == car]
+    a = max(cars, key=lambda oid: int((seq.frames[0].point_instance == oid).sum()))
+    frames = 3
+
+    def hole(t):  # the third of car a's points farthest along its main axis
+        on = seq.frames[t].point_instance == a
+        p = seq.frames[t].points[on]
+        axis = np.linalg.svd(p - p.mean(0), full_matrices=False)[2][0]
+        along = (p - p.mean(0)) @ axis
+        out = np.zeros_like(on)
+        out[np.flatnonzero(on)[along > np.quantile(along, 2 / 3)]] = True
+        return out
+
+    model = _scripted_lidar_decoder(monkeypatch, lambda t: (seq.frames[t].point_instance == a) & (~hole(t) if t else True))
+    plain, filled = (_track_lidar(model, seq, a, frames, cluster_fill=on) for on in (False, True))
+    for t in range(1, frames):
+        lg, ref = filled[t].logits["pts"].float(), plain[t].logits["pts"].float()
+        h = torch.as_tensor(hole(t))
+        z = torch.as_tensor(seq.frames[t].points[:, 2])
+        body = h & (z > z[h].min() + 2 * BOUND_GROUND)  # (the lowest points count as ground and stay)
+        assert (ref[h] < 0).all() and int(body.sum()) > 0.5 * int(h.sum())
+        back = lg[body] >= FILL_LOGIT - 1e-2  # (float16 results)
+        assert float(back.float().mean()) > 0.9, float(back.float().mean())  # a stray point may be a cluster alone
+        others = torch.as_tensor(np.isin(seq.frames[t].point_instance, [c for c in cars if c != a]))
+        assert (lg[others] < 0).all() and (ref[others] < 0).all()
