@@ -345,7 +345,11 @@ check("mask_points", my_mask_points)
 # ground (below their 10th-percentile height + 0.3 m), link the rest into clusters (two points
 # within 0.5 m are one surface: `geometry.dbscan(p, eps=0.5, min_samples=1)`), and return the mask's
 # points on clusters that hold no seed; nothing when no cluster holds one. On the dev split this
-# took the first-frame mask row from 70.5 / 74.4 to 71.1 / 75.7 (image / LiDAR mIoU).
+# took the first-frame mask row from 70.5 / 74.4 to 71.1 / 75.7 (image / LiDAR mIoU). The same
+# clusters also say where the decoder left holes: `mask_carry.bound_clusters` returns, beside the
+# drop, the rest of each seeded cluster the mask holds half of (`cluster_fill`), which took the row
+# on to 72.4 / 78.0. Going further: change `my_carry_bound` to return that fill too, and find a
+# rule that keeps a touching neighbour (a bush against a parked car) out of it.
 
 
 def my_carry_bound(mask, seeds, points):

@@ -395,8 +395,8 @@ def bound_clusters(mask: torch.Tensor, seeds: torch.Tensor, points: torch.Tensor
     (``mask_transfer.lidar_support``, ``cross_pickup``): dev 10:74, a car beside the ego, kept
     its LiDAR mask at 0.9 while the image mask was lost for good. A cluster is one surface, so a
     mask holding most of one holds an object, and the rest of the cluster is that object too,
-    unless a neighbour touches it (a parked car and a pole at its bumper are one cluster; the
-    pole then joins the car).
+    unless a neighbour touches it (a parked car and a bush against it are one cluster, and the
+    bush then joins the car: dev 0:66, LiDAR IoU 0.90 -> 0.76).
     """
     if mask.shape != seeds.shape or mask.shape != points.shape[:1]:
         raise ValueError(f"bound_clusters: mask {tuple(mask.shape)}, seeds {tuple(seeds.shape)} and points "

@@ -227,7 +227,7 @@ class SAM4DPredictor:
         is (``lidar_support``, ``cross_pickup``). Semi-supervised, first-frame mask, image / LiDAR
         mIoU: dev 71.1 / 75.7 -> 72.4 / 78.0, val 71.8 / 72.0 -> 72.7 / 74.8 (dev 0:74, a car
         entering the image at its edge: 0.15 / 0.70 -> 0.84 / 0.95). Loses where a neighbour touches
-        the object (dev 0:66, a parked car and the object at its side: LiDAR 0.90 -> 0.76).
+        the object (dev 0:66, a parked car with a bush against it: LiDAR 0.90 -> 0.76, the bush joins).
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
