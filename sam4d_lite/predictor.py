@@ -209,10 +209,12 @@ class SAM4DPredictor:
         the measurements. Costs ~15 ms per frame and still object (a 2-core CPU, 256 px camera).
       cluster_bound: a tracked frame's LiDAR mask keeps only the points on surfaces (clusters of the
         scan, the ground left out) that its carry reaches: the carried LiDAR mask, or the carried
-        image mask moved into the LiDAR (``mask_carry.carry_bound``; our addition, on by default;
+        image mask moved into the LiDAR (``mask_carry.bound_clusters``; our addition, on by default;
         False is the decoder's output). A tracked mask spreads onto an untracked car that comes
         alongside, and the carry then keeps the spread for good; the image follows it through
-        ``lidar_support``. Applied after ``cross_refine``, before ``lidar_support``, so what is
+        ``lidar_support``. Applied to the first decoder pass, before ``cross_refine`` (the image's
+        second pass is prompted with the bounded LiDAR mask; since session 16, with ``cluster_fill``:
+        dev 72.4 / 78.0 -> 72.6 / 78.3, val 72.7 / 74.8 -> 72.9 / 74.9 against after it), so what is
         stored, carried and remembered is the bounded mask. Semi-supervised, first-frame mask,
         image / LiDAR mIoU: dev 70.5 / 74.4 -> 71.1 / 75.7, val 70.3 / 69.3 -> 71.8 / 72.0;
         without the image mask's seeds dev 70.5 / 73.3, val 71.7 / 70.6 (a LiDAR carry that lay on
@@ -692,10 +694,13 @@ class SAM4DPredictor:
                 prompts = self._carried(state, t - step, todo, frame)
                 cond = self.model.condition(frame, [o.bank.select(t, reverse) for o in todo])
                 out = self.model.decode(frame, prompts, cond)
+                bound = self.cluster_bound or self.cluster_fill
+                if bound:  # first: the image's second pass is prompted with the bounded LiDAR mask
+                    self._bound_lidar(frame, out, prompts)
                 if self.cross_refine:
                     out = self._cross_refine(frame, out, cond)
-                if self.cluster_bound or self.cluster_fill:
-                    self._bound_lidar(frame, out, prompts)
+                    if bound and "pts" in self.cross_refine:  # the LiDAR took its second pass: bound that
+                        self._bound_lidar(frame, out, prompts)
                 if self.lidar_support:
                     self._add_lidar_support(frame, out)
                 if self.carry_blend:
