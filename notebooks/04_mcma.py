@@ -348,7 +348,7 @@ check("mask_points", my_mask_points)
 # took the first-frame mask row from 70.5 / 74.4 to 71.1 / 75.7 (image / LiDAR mIoU). The same
 # clusters also say where the decoder left holes: `mask_carry.bound_clusters` returns, beside the
 # drop, the rest of each seeded cluster the mask holds half of (`cluster_fill`), which took the row
-# on to 72.4 / 78.0. Going further: change `my_carry_bound` to return that fill too, and find a
+# on to 72.6 / 78.3. Going further: change `my_carry_bound` to return that fill too, and find a
 # rule that keeps a touching neighbour (a bush against a parked car) out of it.
 
 

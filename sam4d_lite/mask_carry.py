@@ -360,8 +360,8 @@ BOUND_LINK = 0.5  # metres: two points closer than this are one surface (64 beam
 BOUND_GROUND = 0.3  # metres above the crop's ground (its 10th-percentile height): left out of the clusters
 BOUND_PAD = 1.0  # metres around the mask and its seeds, in bird's-eye view, that the clusters are built over
 # A seeded cluster the mask holds at least this share of is the object's surface, all of it.
-# Semi-supervised, first-frame mask, image / LiDAR mIoU on dev: 0.3 72.4 / 77.9, 0.5 72.4 / 78.0,
-# 0.7 72.5 / 76.8 (without the fill 71.1 / 75.7).
+# Semi-supervised, first-frame mask, image / LiDAR mIoU on dev (swept with the bound after
+# cross_refine, as it was then): 0.3 72.4 / 77.9, 0.5 72.4 / 78.0, 0.7 72.5 / 76.8 (no fill 71.1 / 75.7).
 FILL_SHARE = 0.5
 
 
@@ -392,8 +392,10 @@ def bound_clusters(mask: torch.Tensor, seeds: torch.Tensor, points: torch.Tensor
     Why the fill: the decoder leaves holes in a car it tracks well, and the holes it leaves are
     where the image mask says nothing, most of all the few points of a car entering the camera's
     view at the image's edge. Those points are what would tell the image where the car is
-    (``mask_transfer.lidar_support``, ``cross_pickup``): dev 10:74, a car beside the ego, kept
-    its LiDAR mask at 0.9 while the image mask was lost for good. A cluster is one surface, so a
+    (``mask_transfer.lidar_support``, ``cross_pickup``): dev 0:74 and 10:74, cars beside the ego
+    entering the image, kept their LiDAR masks at 0.7-0.9 while their image masks were lost (the
+    fill brings 0:74's back, image IoU 0.15 -> 0.84; 10:74's in-view points are its lowest, ground
+    to the clusters, and it only rises 0.11 -> 0.37). A cluster is one surface, so a
     mask holding most of one holds an object, and the rest of the cluster is that object too,
     unless a neighbour touches it (a parked car and a bush against it are one cluster, and the
     bush then joins the car: dev 0:66, LiDAR IoU 0.90 -> 0.76).

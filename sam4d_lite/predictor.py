@@ -227,8 +227,9 @@ class SAM4DPredictor:
         holes in a well-tracked car are where the image says nothing, most of all the points of a
         car entering the camera's view, and those are the points that tell the image where the car
         is (``lidar_support``, ``cross_pickup``). Semi-supervised, first-frame mask, image / LiDAR
-        mIoU: dev 71.1 / 75.7 -> 72.4 / 78.0, val 71.8 / 72.0 -> 72.7 / 74.8 (dev 0:74, a car
-        entering the image at its edge: 0.15 / 0.70 -> 0.84 / 0.95). Loses where a neighbour touches
+        mIoU: dev 71.1 / 75.7 -> 72.4 / 78.0, val 71.8 / 72.0 -> 72.7 / 74.8, bounded after
+        ``cross_refine`` (72.6 / 78.3 and 72.9 / 74.9 before it, as now; dev 0:74, a car entering
+        the image at its edge: 0.15 / 0.70 -> 0.84 / 0.95). Loses where a neighbour touches
         the object (dev 0:66, a parked car with a bush against it: LiDAR 0.90 -> 0.76, the bush joins).
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
