@@ -59,6 +59,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/predictor.py
 	$(BIN)/python bench/engine.py
 	$(BIN)/python bench/decoder_diagnostics.py
+	$(BIN)/python bench/train_step.py
 
 clean:
 	rm -rf $(VENV) out runs *.egg-info

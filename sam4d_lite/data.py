@@ -62,7 +62,8 @@ import numpy as np
 import torch
 
 from data_synth.classes import THING_CLASS_IDS
-from data_synth.sequence import Sequence
+from data_synth.io import load_frame, load_sequence
+from data_synth.sequence import Frame, Sequence
 
 from .model import FrameInput
 
@@ -232,8 +233,8 @@ class ClipDataset:
     pair ``(seed, i)``, not ``seed + i``, so that seed 1 does not replay seed 0 shifted by one.
 
     Arguments:
-      sequences: ``Sequence`` objects, or paths of sequence folders (loaded with
-        ``data_synth.load_sequence`` when first used, the last ``cache_size`` kept).
+      sequences: ``Sequence`` objects, or paths of sequence folders (read a frame at a time with
+        ``data_synth.io.load_frame`` when first used, the last ``cache_size`` frames kept).
       clip_len: consecutive frames per clip (stride 1); 8 in the paper.
       max_objects: most target objects per clip.
       image_size: S, the side of the model's square image and of ``img_gt``.
@@ -258,7 +259,9 @@ class ClipDataset:
         paper leaves out of training and evaluation (supp. C.1), as ``evaluate.py`` does.
       category_probs: probabilities of the categories "both", "img", "pts".
       seed: base seed of ``__getitem__``.
-      cache_size: loaded sequence folders kept in memory.
+      cache_size: frames read from sequence folders kept in memory. A clip reads only its own
+        frames: reading a whole 40-frame sequence for one clip took 0.6 s, a quarter of a
+        single-frame training step.
     """
 
     def __init__(self, sequences: list, *, clip_len: int = 8, max_objects: int = 6, image_size: int = 128,
@@ -268,7 +271,7 @@ class ClipDataset:
                  min_volume: float = 10.0, things_prob: float = 0.75,
                  exclude_classes: tuple[str, ...] = ("road", "lane_marking", "sidewalk", "curb", "terrain"),
                  category_probs: tuple[float, float, float] = (0.5, 0.25, 0.25), seed: int = 0,
-                 cache_size: int = 4, visible_pixels: int | None = None, visible_points: int | None = None):
+                 cache_size: int = 32, visible_pixels: int | None = None, visible_points: int | None = None):
         visible_pixels = min_pixels if visible_pixels is None else visible_pixels
         visible_points = min_points if visible_points is None else visible_points
         for name, v, lo in (("clip_len", clip_len, 1), ("max_objects", max_objects, 1), ("image_size", image_size, 1),
@@ -307,7 +310,8 @@ class ClipDataset:
                 raise ValueError(f"`camera` {camera!r} is not in sequence {src.name!r} (cameras: {list(src.cameras)})")
         # Clip starts per sequence, flattened: index i -> (sequence, start) by a search.
         self._ends = np.cumsum([s.num_frames - self.clip_len + 1 for s in self._sources])
-        self._cache: OrderedDict[int, Sequence] = OrderedDict()
+        self._headers: dict[int, Sequence] = {}  # a folder's sequence without its frames
+        self._frames: OrderedDict[tuple[int, int], Frame] = OrderedDict()
 
     # -------------------------------------------------------------------------- sources
 
@@ -345,24 +349,29 @@ class ClipDataset:
         except (KeyError, TypeError) as exc:
             raise ValueError(f"masklets of sequence {name!r}: every entry needs 'id', 'score' and 'volume'") from exc
 
-    def sequence(self, index: int) -> Sequence:
-        """The ``index``-th sequence, loaded (and cached) if it was given as a folder."""
+    def header(self, index: int) -> Sequence:
+        """The ``index``-th sequence's cameras, classes and instances (a folder's without its frames)."""
         src = self._sources[index]
         if src.sequence is not None:
             return src.sequence
-        if index in self._cache:
-            self._cache.move_to_end(index)
-            return self._cache[index]
-        import data_synth
+        if index not in self._headers:
+            self._headers[index] = load_sequence(src.path, frames=[])
+        return self._headers[index]
 
-        load = getattr(data_synth, "load_sequence", None)
-        if load is None:
-            raise ImportError("data_synth.load_sequence is not available: cannot read sequence folders")
-        seq = load(src.path)
-        self._cache[index] = seq
-        while len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
-        return seq
+    def frame(self, index: int, t: int) -> Frame:
+        """Frame ``t`` of the ``index``-th sequence, read (and cached) if it was given as a folder."""
+        src = self._sources[index]
+        if src.sequence is not None:
+            return src.sequence.frames[t]
+        key = (index, int(t))
+        if key in self._frames:
+            self._frames.move_to_end(key)
+            return self._frames[key]
+        fr = load_frame(src.path, int(t), list(self.header(index).cameras))
+        self._frames[key] = fr
+        while len(self._frames) > self.cache_size:
+            self._frames.popitem(last=False)
+        return fr
 
     # -------------------------------------------------------------------------- sampling
 
@@ -396,8 +405,8 @@ class ClipDataset:
 
     def candidates(self, sequence_index: int, start: int) -> dict[str, list[tuple[int, bool]]]:
         """Targets on frame ``start`` by category: ``{"both": [(id, is_thing), ...], "img": ..., "pts": ...}``."""
-        src, seq = self._sources[sequence_index], self.sequence(sequence_index)
-        fr = seq.frames[start]
+        src, seq = self._sources[sequence_index], self.header(sequence_index)
+        fr = self.frame(sequence_index, start)
         imap, pinst = fr.instance_maps[self.camera], np.asarray(fr.point_instance)
         pix = dict(zip(*np.unique(imap, return_counts=True)))
         pts = dict(zip(*np.unique(pinst, return_counts=True)))
@@ -446,7 +455,7 @@ class ClipDataset:
         if not 0 <= start <= self._sources[sequence_index].num_frames - self.clip_len:
             raise ValueError(f"`start` {start} leaves fewer than clip_len={self.clip_len} frames in "
                              f"sequence {self._sources[sequence_index].name!r}")
-        seq = self.sequence(sequence_index)
+        seq = self.header(sequence_index)
         if candidates is None:
             candidates = self.candidates(sequence_index, start)
         chosen = self.select(candidates, rng)
@@ -456,7 +465,8 @@ class ClipDataset:
         ids = np.array([c[0] for c in chosen], np.int64)
         cam = seq.cameras[self.camera]
         K, c2l = augmentation.camera(cam.K, cam.camera_to_lidar, cam.width)
-        frames = [self._frame(seq.frames[t], ids, K, c2l, augmentation) for t in range(start, start + self.clip_len)]
+        frames = [self._frame(self.frame(sequence_index, t), ids, K, c2l, augmentation)
+                  for t in range(start, start + self.clip_len)]
         classes = {inst.id: inst.class_id for inst in seq.instances}
         return Clip(frames=frames, obj_ids=[int(x) for x in ids], sequence_name=self._sources[sequence_index].name,
                     start=int(start), categories=[c[1] for c in chosen],

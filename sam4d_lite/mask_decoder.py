@@ -242,8 +242,9 @@ class MaskDecoder(nn.Module):
         """(B, K, L) logits of modality m: its tokens upscaled to every pixel / point, dotted with
         each mask token's hypernetwork output, plus the prompt-field priors."""
         emb = self.upscale[m](tokens, frame, fields)  # (B, L, D/8)
-        hyper = torch.stack([h(mask_tok[:, i]) for i, h in enumerate(self.hyper[m])], dim=1)
-        logits = (hyper @ emb.transpose(1, 2))[:, sel] + self.mask_bias[m]
+        # Only the returned candidates' hypernetworks run: the others' (B, L) logits would be dropped.
+        hyper = torch.stack([self.hyper[m][i](mask_tok[:, i]) for i in range(self.num_mask_tokens)[sel]], dim=1)
+        logits = hyper @ emb.transpose(1, 2) + self.mask_bias[m]
         if fields is not None:
             logits = logits + self.field_priors(m, emb, fields)[:, None]
         return logits

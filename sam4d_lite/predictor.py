@@ -231,6 +231,8 @@ class SAM4DPredictor:
         ``cross_refine`` (72.6 / 78.3 and 72.9 / 74.9 before it, as now; dev 0:74, a car entering
         the image at its edge: 0.15 / 0.70 -> 0.84 / 0.95). Loses where a neighbour touches
         the object (dev 0:66, a parked car with a bush against it: LiDAR 0.90 -> 0.76, the bush joins).
+        Both also act on a corrected frame whose prompt gives nothing in the LiDAR, seeded by the
+        frame's LiDAR mask before the correction (``_bound_correction``, session 17).
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
@@ -450,6 +452,8 @@ class SAM4DPredictor:
                 break  # nothing to move, or the same input again (a given mask moves the same each round)
             out, override = self._decode_prompted(frame, prompt, call, cond)
             last = call
+        if not fresh and (self.cluster_bound or self.cluster_fill):
+            self._bound_correction(frame, prompt, out, obj.results[frame_idx])
         entry = self.model.encode_memory(frame, out, is_prompted=True, masks=override or None)[0]
         obj.bank.add(entry)
         obj.results[frame_idx] = self._result(out, 0, is_prompted=True)
@@ -643,14 +647,38 @@ class SAM4DPredictor:
             img = c.by_modality["img"].mask
             if holds_object(img):
                 seeds = seeds | (transfer(img[None].float(), "img", "pts", frame)[0] > 0.5)
-            if int(seeds.sum()) < MIN_SOURCE:
-                continue
-            lg = out.masks["pts"][b]
-            drop, fill = bound_clusters(lg > 0, seeds, frame.points)
-            if self.cluster_bound:
-                lg[drop] = lg[drop].clamp(max=-10.0)
-            if self.cluster_fill:
-                lg[fill] = lg[fill].clamp(min=FILL_LOGIT)
+            self._bound_row(frame, out.masks["pts"][b], seeds)
+
+    def _bound_row(self, frame: FrameFeatures, lg: torch.Tensor, seeds: torch.Tensor) -> None:
+        """One object's LiDAR logits ``lg`` (N,), bounded and filled from ``seeds`` (N,) bool; in
+        place, and not at all from fewer than ``MIN_SOURCE`` seeds."""
+        if int(seeds.sum()) < MIN_SOURCE:
+            return
+        drop, fill = bound_clusters(lg > 0, seeds, frame.points)
+        if self.cluster_bound:
+            lg[drop] = lg[drop].clamp(max=-10.0)
+        if self.cluster_fill:
+            lg[fill] = lg[fill].clamp(min=FILL_LOGIT)
+
+    def _bound_correction(self, frame: FrameFeatures, prompt: ObjectPrompt, out: TrackOutput,
+                          before: FrameResult) -> None:
+        """``cluster_bound`` and ``cluster_fill`` on a corrected frame (one that had masks) whose
+        prompt gives nothing in the LiDAR: the re-decoded LiDAR mask, bounded and filled from the
+        frame's LiDAR mask ``before`` the correction, as a tracked mask is from its carry; in place.
+
+        An image click there refines the LiDAR mask through its dense prompt (the mask before), and
+        the re-decoded mask spread onto the surfaces around the object as a tracked one does. On the
+        offline protocol (Fig. 6: a click on the worst frame, 6 sequences, 36 objects), image / LiDAR
+        mIoU at 2, 3 and 4 prompted frames: val 63.5 / 62.8, 65.6 / 64.0, 67.1 / 64.6 -> 64.7 / 65.7,
+        66.8 / 66.9, 68.3 / 67.4; dev 60.4 / 69.1, 61.9 / 72.4, 63.3 / 73.6 -> 60.6 / 69.0, 62.0 /
+        72.4, 63.4 / 73.7. Bounding only the stored result (the memory encoding the decoder's mask)
+        gave the same at 4 frames."""
+        if "pts" not in self._unprompted(prompt) or before.object_score["pts"] <= 0:
+            return
+        if float(out.object_score["pts"][0]) <= 0:
+            return
+        lg = out.masks["pts"][0]
+        self._bound_row(frame, lg, before.logits["pts"].to(lg.device) > 0)
 
     def _add_lidar_support(self, frame: FrameFeatures, out: TrackOutput) -> None:
         """``lidar_support``: the image logits of the objects present in both modalities, whose LiDAR

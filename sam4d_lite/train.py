@@ -355,10 +355,39 @@ def jitter_carry(prompts: list[ObjectPrompt | None], rng: np.random.Generator, p
     return out
 
 
+def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
+    """The frame as if its scan held only a random ``share`` of its points, after the LiDAR encoder
+    saw all of them: ``(feats, clip_frame)`` with the per-point features, points, LiDAR truth and
+    presence cut to that subset. Everything after the encoders (prompt fields, decoder heads,
+    losses, corrective clicks, the mask carry, the memory encoding) then works on the subset.
+
+    Our addition to the recipe, for a 2-core CPU: with 12-24 objects a step, each (objects x points)
+    tensor of the decoder's per-point heads and losses is most of a step's time (halving a scan's
+    points halves a stage-1 step), while the voxel encoder and every voxel-level tensor stay whole.
+    The mask loss on a random share of the points estimates the loss on all of them without bias,
+    as Mask2Former's loss on sampled points (Cheng et al., 2022; uniform here, where a scan's points
+    already lie on the surfaces). An object present in the LiDAR with none of its points drawn
+    counts as absent on that frame."""
+    if share >= 1.0 or feats.lidar is None:
+        return feats, clip_frame
+    n = feats.num_points
+    keep = np.flatnonzero(rng.random(n) < share)
+    idx = torch.from_numpy(keep)
+    lid = feats.lidar
+    lid = replace(lid, point_feats=lid.point_feats[idx], point_valid=lid.point_valid[idx],
+                  point_to_s16=lid.point_to_s16[idx], point_to_s4=lid.point_to_s4[idx])
+    feats = replace(feats, points=feats.points[idx], lidar=lid, _cache={})
+    pts_gt = clip_frame.pts_gt[:, idx]
+    clip_frame = replace(clip_frame, input=replace(clip_frame.input, points=np.asarray(clip_frame.input.points)[keep]),
+                         pts_gt=pts_gt, pts_present=clip_frame.pts_present & pts_gt.any(1))
+    return feats, clip_frame
+
+
 def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w: LossWeights,
-             recompute_encoders: bool = False) -> tuple[torch.Tensor, dict]:
+             recompute_encoders: bool = False, decode_points: float = 1.0) -> tuple[torch.Tensor, dict]:
     """Track one clip with simulated prompts; returns the mean loss over frames and log values.
-    ``recompute_encoders``: activation checkpointing of the encoders (``SAM4DLite.encode_frame``)."""
+    ``recompute_encoders``: activation checkpointing of the encoders (``SAM4DLite.encode_frame``).
+    ``decode_points``: the share of each scan's points decoded and supervised (``decode_subset``)."""
     cfg = model.config
     O, T = len(clip.obj_ids), len(clip.frames)
     banks = [MemoryBank(max_unprompted=cfg.max_unprompted, max_prompted=cfg.max_prompted) for _ in range(O)]
@@ -380,6 +409,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
             d = depth_loss(model, feats, cf.input)
             total = total + w.depth * d
             logs["depth"] = logs.get("depth", 0.0) + float(d.detach())
+        feats, cf = decode_subset(feats, cf, decode_points, rng)
         memories = [b.select(t) for b in banks]
         if t == 0:
             prompts = [first_prompt(cf, o, rng, sim, model.modalities, cfg.image_size, clip.categories[o])
@@ -392,6 +422,8 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
                 prompts = [corrective_prompt(model, out, cf, o, prompts[o], rng) for o in range(O)]
                 out = model.track_step(feats, prompts, memories)
                 add(*step_loss(model, out, cf, feats, w))
+            if T == 1:  # nothing reads a single frame's memory or carry
+                continue
             # A mask prompt is the frame's output and its memory, as SAM2 keeps it.
             override, scores = {}, dict(out.object_score)
             for m in model.modalities:
@@ -415,11 +447,12 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
             prompts = [corrective_prompt(model, out, cf, o, None, rng) for o in range(O)]
             out = model.track_step(feats, prompts, memories)
             add(*step_loss(model, out, cf, feats, w))
-            entries = model.encode_memory(feats, out, is_prompted=True)
         else:
             out = model.track_step(feats, carried, memories)
             add(*step_loss(model, out, cf, feats, w))
-            entries = model.encode_memory(feats, out, is_prompted=False)
+        if t == T - 1:  # the clip's last memory would never be read
+            break
+        entries = model.encode_memory(feats, out, is_prompted=t == second)
         prev = (feats, out.masks, out.object_score)
         for b, e in zip(banks, entries):
             b.add(e)
@@ -459,6 +492,8 @@ class TrainConfig:
     # The same for the decoder's per-pixel / per-point mask logits (MaskDecoder.recompute_heads). On
     # 30 stage-2 steps (4-frame clips, 12 objects, heap cap on): peak 3403 -> 3008 MB, 172 -> 188 s.
     recompute_heads: bool = True
+    # The share of each scan's points decoded and supervised in a step (run_clip, decode_subset).
+    decode_points: float = 1.0
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
 
@@ -472,6 +507,7 @@ class TrainConfig:
             "num_sequences": (self.num_sequences >= 1, ">= 1"),
             "frames_per_sequence": (self.frames_per_sequence >= 1, ">= 1"),
             "voxel_size": (self.voxel_size >= 0, ">= 0 (0: the model config's)"),
+            "decode_points": (0 < self.decode_points <= 1, "in (0, 1]"),
             "sim.carry_drop": (0 <= self.sim.carry_drop <= 1, "in [0, 1]"),
             "sim.carry_none": (0 <= self.sim.carry_none <= 1, "in [0, 1]"),
             "sim.carry_jitter": (0 <= self.sim.carry_jitter <= 1, "in [0, 1]"),
@@ -628,7 +664,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         rng = np.random.default_rng((tc.seed, step, rank))
         clip = ds.sample(rng)
         clip.frames = clip.frames[: curriculum_length(step, tc)]
-        loss, logs = run_clip(model, clip, rng, tc.sim, tc.weights, tc.recompute_encoders)
+        loss, logs = run_clip(model, clip, rng, tc.sim, tc.weights, tc.recompute_encoders, tc.decode_points)
         opt.zero_grad(set_to_none=True)  # an unused parameter is skipped, the same way after a resume
         loss.backward()
         if world > 1:

@@ -29,6 +29,20 @@ def test_decoder_diagnostics_by_definition(capsys):
     assert '"stride4_ceiling"' in capsys.readouterr().out
 
 
+def test_train_step_forecasts_the_recipe_from_its_step_times(capsys):
+    path = Path(__file__).resolve().parents[1] / "bench" / "train_step.py"
+    spec = importlib.util.spec_from_file_location("train_step", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    res = mod.main(["--steps", "1", "--sequences", "1", "--decode-points", "0.5", "--no-recompute-heads"])
+    for name, stage in mod.STAGES.items():
+        r = res[name]
+        assert r["sec_per_step"] > 0 and r["recipe_steps"] == stage["steps"]
+        assert abs(r["stage_minutes"] - r["sec_per_step"] * stage["steps"] / 60) <= 0.05
+    assert abs(res["recipe_minutes"] - res["stage1"]["stage_minutes"] - res["stage2"]["stage_minutes"]) <= 0.01
+    assert res["peak_rss_mb"] > 0 and '"recipe_minutes"' in capsys.readouterr().out
+
+
 def test_machine_info_says_what_a_timing_ran_on():
     import json
     import os

@@ -381,18 +381,36 @@ def test_pseudo_labels_drop_low_score_and_small_masklets():
     assert {o for _ in range(20) for o in loose.sample(rng).obj_ids} == {10, 11, 20, 21, 30}
 
 
-def test_sequence_folders_load_lazily_once_with_their_masklets(tmp_path, monkeypatch):
+def test_sequence_folders_read_lazily_each_frame_once_with_their_masklets(tmp_path, monkeypatch):
+    import dataclasses
+
+    import sam4d_lite.data as D
+
     folder = tmp_path / "seq_a"
     folder.mkdir()
     (folder / "meta.json").write_text(json.dumps({"num_frames": 4, "cameras": {"FRONT": {}}}))
     (folder / "masklets.json").write_text(json.dumps(MASKLETS))
-    loads = []
-    monkeypatch.setattr(data_synth, "load_sequence", lambda p: loads.append(p) or SEQ, raising=False)
-    ds = ClipDataset([str(folder)], clip_len=4, image_size=S, labels="pseudo", augment=False)
-    assert loads == [] and len(ds) == 1
-    clips = [ds.sample(np.random.default_rng(i)) for i in range(5)]
-    assert len(loads) == 1 and clips[0].sequence_name == "seq_a"
+    headers, frames = [], []
+    monkeypatch.setattr(D, "load_sequence", lambda p, frames=None: headers.append(frames) or
+                        dataclasses.replace(SEQ, frames=[]))
+    monkeypatch.setattr(D, "load_frame", lambda p, t, cams: frames.append(t) or SEQ.frames[t])
+    ds = ClipDataset([str(folder)], clip_len=2, image_size=S, labels="pseudo", augment=False, cache_size=4)
+    assert headers == [] and frames == [] and len(ds) == 3
+    clips = [ds.sample(np.random.default_rng(i)) for i in range(12)]
+    assert headers == [[]], "the sequence's header is read once, without its frames"
+    assert sorted(frames) == sorted(set(frames)) and set(frames) <= {0, 1, 2, 3}, "each frame is read once"
+    assert clips[0].sequence_name == "seq_a"
+    small = ClipDataset([str(folder)], clip_len=2, image_size=S, labels="pseudo", augment=False, cache_size=1)
+    for i in range(4):
+        small.sample(np.random.default_rng(i))
+        assert len(small._frames) == 1, "the cache keeps at most cache_size frames"
     assert set().union(*(c.obj_ids for c in clips)) <= {10, 21, 30}
+    direct = ClipDataset([dataclasses.replace(SEQ, extra={**SEQ.extra, "masklets": MASKLETS})], clip_len=2,
+                         image_size=S, labels="pseudo", augment=False)
+    for i in range(3):  # the frames read from the folder make the clips the sequence in memory makes
+        a, b = ds.sample(np.random.default_rng(i)), direct.sample(np.random.default_rng(i))
+        b.sequence_name = a.sequence_name
+        assert_clips_equal(a, b)
 
 
 @pytest.fixture(scope="module")

@@ -499,6 +499,56 @@ def test_cluster_bound_drops_a_neighbour_the_tracked_lidar_mask_spreads_onto(seq
         assert torch.equal(lg[on_a], ref[on_a])  # the tracked car: as decoded
 
 
+def test_a_corrective_image_click_keeps_the_lidar_mask_on_its_surfaces(seq, monkeypatch):
+    """A car tracked to frame 2, then corrected there with an image click. The decoder's re-decoded
+    LiDAR mask spreads onto a second car apart from it and leaves a hole in the first: with the
+    bound and the fill, seeded by the frame's LiDAR mask before the click, the second car is off and
+    the hole is back; without them, or when the correction is a LiDAR click, the mask is the
+    decoder's."""
+    car_ids = {i.id for i in seq.instances if i.class_id == next(c.id for c in seq.classes if c.name == "car")}
+    fr = seq.frames[2]
+
+    def car_points(oid):
+        return fr.point_instance == oid
+
+    a = max(car_ids, key=lambda oid: int(car_points(oid).sum()))
+    apart = [oid for oid in car_ids if oid != a and car_points(oid).sum() >= 10 and np.linalg.norm(
+        fr.points[car_points(oid)][:, None] - fr.points[car_points(a)][None], axis=-1).min() > 2]
+    b = max(apart, key=lambda oid: int(car_points(oid).sum()))
+    on_a, on_b = torch.as_tensor(car_points(a)), torch.as_tensor(car_points(b))
+    hole = torch.zeros_like(on_a)
+    hole[torch.nonzero(on_a).flatten()[::4]] = True  # every fourth of car a's points
+    corrected = {"now": False}
+    model = _scripted_lidar_decoder(monkeypatch, lambda t: (car_points(a) & ~hole.numpy()) | car_points(b)
+                                    if t == 2 and corrected["now"] else seq.frames[t].point_instance == a)
+    z = torch.as_tensor(fr.points[:, 2])
+    body_b = on_b & (z > z[on_b].min() + 2 * BOUND_GROUND)  # (the lowest points count as ground and stay)
+    body_hole = hole & (z > z[on_a].min() + 2 * BOUND_GROUND)
+    for rules, click in (({}, "img"), ({"cluster_bound": False, "cluster_fill": False}, "img"), ({}, "pts")):
+        corrected["now"] = False
+        pred = SAM4DPredictor(model, **rules)
+        state = pred.init_state(seq)
+        f0 = seq.frames[0]
+        pred.add_new_points_or_box(state, 0, a, points=f0.points[f0.point_instance == a][:1], labels=[1],
+                                   modality="pts")
+        list(pred.propagate_in_video(state, max_frame_num_to_track=2))
+        assert state.objects[a].results[2].is_prompted is False
+        corrected["now"] = True
+        if click == "img":
+            pred.add_new_points_or_box(state, 2, a, points=[[40.0, 30.0]], labels=[1], modality="img",
+                                       clear_old_points=False)
+        else:
+            pred.add_new_points_or_box(state, 2, a, points=fr.points[on_a.numpy()][:1], labels=[1], modality="pts",
+                                       clear_old_points=False)
+        lg = state.objects[a].results[2].logits["pts"].float()
+        assert (lg[on_a & ~hole] > 0).all()
+        if rules or click == "pts":  # the decoder's
+            assert (lg[on_b] > 0).all() and (lg[hole] < 0).all()
+        else:
+            assert int(body_b.sum()) > 0.6 * int(on_b.sum()) and (lg[body_b] <= -10).all()
+            assert int(body_hole.sum()) > 0 and (lg[body_hole] >= FILL_LOGIT - 1e-2).all()
+
+
 def _scripted_lidar_decoder(monkeypatch, on_points):
     """A tiny model whose decoder returns, on frame t, the LiDAR mask ``on_points(t)`` (N,) bool as
     logits +-5, an empty image mask (no image seeds: the LiDAR carry alone) and present scores."""

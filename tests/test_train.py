@@ -319,6 +319,49 @@ def test_recomputed_encoders_give_the_same_loss_and_gradients(seq_dir):
         torch.testing.assert_close(g1[n], g0[n], atol=1e-5, rtol=1e-4, msg=n)
 
 
+def test_decode_subset_cuts_every_per_point_tensor_to_the_same_points(seq_dir):
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64)).eval()
+    cf = ClipDataset([seq_dir], clip_len=1, max_objects=4, image_size=64, augment=False,
+                     visible_points=1).sample(np.random.default_rng(0)).frames[0]
+    with torch.no_grad():
+        feats = model.encode_frame(cf.input)
+    same = T.decode_subset(feats, cf, 1.0, np.random.default_rng(0))
+    assert same[0] is feats and same[1] is cf, "a share of 1 decodes the whole scan"
+    sub, csub = T.decode_subset(feats, cf, 0.3, np.random.default_rng(3))
+    n, k = feats.num_points, sub.num_points
+    assert abs(k - 0.3 * n) < 4 * np.sqrt(n * 0.3 * 0.7), (k, n)
+    # Find each kept point among the scan's by its coordinates (an independent route to the rows).
+    rows = {tuple(p): i for i, p in enumerate(np.asarray(cf.input.points).tolist())}
+    idx = torch.tensor([rows[tuple(p)] for p in np.asarray(csub.input.points).tolist()])
+    assert len(idx) == k and bool((idx[1:] > idx[:-1]).all()), "distinct rows, in the scan's order"
+    torch.testing.assert_close(sub.points, feats.points[idx])
+    for name in ("point_feats", "point_valid", "point_to_s16", "point_to_s4"):
+        assert torch.equal(getattr(sub.lidar, name), getattr(feats.lidar, name)[idx]), name
+    assert torch.equal(csub.pts_gt, cf.pts_gt[:, idx]) and torch.equal(csub.img_gt, cf.img_gt)
+    assert sub.lidar.s4 is feats.lidar.s4 and sub.tokens is feats.tokens, "voxel and token tensors stay whole"
+    assert torch.equal(csub.pts_present, cf.pts_present & cf.pts_gt[:, idx].any(1))
+    # The decoder's per-point embeddings are point-local: on the subset they are the whole scan's, cut.
+    up = model.mask_decoder.upscale["pts"]
+    tokens = torch.randn(2, feats.lidar.s16.num_voxels, model.config.d_model)
+    with torch.no_grad():
+        torch.testing.assert_close(up(tokens, sub), up(tokens, feats)[:, idx])
+
+
+def test_a_clip_decoded_on_a_share_of_its_points_trains(seq_dir):
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64))
+    clip = ClipDataset([seq_dir], clip_len=3, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
+    calls = []
+    encode = model.encode_memory
+    model.encode_memory = lambda *a, **k: calls.append(1) or encode(*a, **k)
+    loss, _ = T.run_clip(model, clip, np.random.default_rng(1), T.SimConfig(), T.LossWeights(), decode_points=0.5)
+    loss.backward()
+    assert torch.isfinite(loss) and len(calls) == 2, "frames 0 and 1 are remembered, the last is not"
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for n, p in model.named_parameters()
+               if n.startswith("mask_decoder.upscale.pts"))
+
+
 _HEAP_PROBE = """
 import ctypes, sys
 from sam4d_lite.train import cap_heap_growth
@@ -348,7 +391,8 @@ def test_capped_heap_gives_freed_large_blocks_back():
 
 
 @pytest.mark.parametrize("field,value", [("steps", 0), ("lr", 0.0), ("pct_start", 1.0), ("clip_len", 0),
-                                         ("curriculum", 1.5), ("max_objects", 0), ("grad_clip", -1.0)])
+                                         ("curriculum", 1.5), ("max_objects", 0), ("grad_clip", -1.0),
+                                         ("decode_points", 0.0), ("decode_points", 1.5)])
 def test_train_config_names_a_bad_value(field, value):
     with pytest.raises(ValueError, match=f"TrainConfig.{field} "):
         T.TrainConfig(**{field: value})
