@@ -1,14 +1,14 @@
 """Training speed, printed as JSON (DESIGN.md target: the shipped recipe within 30 minutes of a 2-core
 CPU, peak memory <= 4 GB).
 
-    python bench/train_step.py [--steps 6] [--decode-points 1.0] [--no-recompute-heads] [--sequences 4]
+    python bench/train_step.py [--steps 6] [--decode-points 1.0] [--no-recompute-heads] [--sequences 24]
 
 Times the shipped recipe's two kinds of step (README, "Training"): stage 1 (single frames, 24
 objects) and stage 2 (4-frame clips, 12 objects, the mask carry), each over the same clips, from
-the shipped weights, on a few freshly generated train-split sequences. ``recipe_minutes`` is the
-two stages' step counts times these means: a forecast of ``train_seconds``, not a measurement of a
-run (the clips of a run vary; stage 2's first fifth has shorter clips). Steps are timed whole:
-the clip's reading, forward, backward and the optimizer step. Compare runs on the same machine
+the shipped weights, on freshly generated train-split sequences (the recipe's 24, of 40 frames).
+``recipe_minutes`` is the two stages' step counts times these means: a forecast of
+``train_seconds``, not a measurement of a run (the clips of a run vary; stage 2's first fifth has
+shorter clips). Steps are timed whole: the clip's reading, forward, backward and the optimizer step. Compare runs on the same machine
 only: these shared 2-core machines differ by up to 2x.
 """
 
@@ -33,8 +33,10 @@ from sam4d_lite.utils import machine_info
 
 # The shipped recipe's two stages (README, "Training"; sam4d_lite/checkpoints/training.json).
 STAGES = {
-    "stage1": dict(steps=500, clip_len=1, curriculum=0.0, max_objects=24, lr=3e-3, pct_start=0.1, seed=0),
-    "stage2": dict(steps=220, clip_len=4, curriculum=0.2, max_objects=12, lr=2e-3, pct_start=0.1, seed=1),
+    "stage1": {"steps": 500, "clip_len": 1, "curriculum": 0.0, "max_objects": 24, "lr": 3e-3, "pct_start": 0.1,
+               "seed": 0},
+    "stage2": {"steps": 220, "clip_len": 4, "curriculum": 0.2, "max_objects": 12, "lr": 2e-3, "pct_start": 0.1,
+               "seed": 1},
 }
 
 
@@ -68,10 +70,13 @@ def time_stage(name: str, seqs: list, steps: int, decode_points: float, recomput
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--steps", type=int, default=6, help="timed steps per stage (after one warm-up step)")
-    p.add_argument("--decode-points", type=float, default=1.0, help="share of each scan's points decoded (train's flag)")
+    p.add_argument("--decode-points", type=float, default=1.0,
+                   help="share of each scan's points decoded (train's flag)")
     p.add_argument("--no-recompute-heads", dest="recompute_heads", action="store_false",
                    help="keep the decoder heads' activations (train's flag; the recipe recomputes them)")
-    p.add_argument("--sequences", type=int, default=4, help="train-split sequences generated (20 frames each)")
+    p.add_argument("--sequences", type=int, default=24,
+                   help="train-split sequences generated, 40 frames each (the recipe's 24: fewer fit the "
+                        "reader's cache and hide its cost)")
     p.add_argument("--threads", type=int, default=2)
     a = p.parse_args(argv)
     if a.steps < 1 or a.sequences < 1:
@@ -81,7 +86,7 @@ def main(argv: list[str] | None = None) -> dict:
     torch.set_num_threads(a.threads)
     cap_heap_growth()
     with tempfile.TemporaryDirectory() as tmp:
-        tc = TrainConfig(num_sequences=a.sequences, frames_per_sequence=20)
+        tc = TrainConfig(num_sequences=a.sequences)
         seqs = prepare_sequences(None, Path(tmp), tc, "truth")
         stages = {name: time_stage(name, seqs, a.steps, a.decode_points, a.recompute_heads) for name in STAGES}
     res = {

@@ -367,7 +367,13 @@ def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
     The mask loss on a random share of the points estimates the loss on all of them without bias,
     as Mask2Former's loss on sampled points (Cheng et al., 2022; uniform here, where a scan's points
     already lie on the surfaces). An object present in the LiDAR with none of its points drawn
-    counts as absent on that frame."""
+    counts as absent on that frame.
+
+    Measured, and not in the shipped recipe: the recipe at 0.5 (with ``--no-recompute-heads``)
+    trained in 35.8 min (stage 1 15.5 min; 22.8 min with every point, on the same CPU), but its
+    object scores stopped reading the dense (carried) prompts: every tracked LiDAR mask was judged
+    absent (dev semi mask 56.3 / 0.0). The same stage 1 with every point reads them
+    (docs/HISTORY.md, session 17); the cause is not found."""
     if share >= 1.0 or feats.lidar is None:
         return feats, clip_frame
     n = feats.num_points
@@ -492,7 +498,8 @@ class TrainConfig:
     # The same for the decoder's per-pixel / per-point mask logits (MaskDecoder.recompute_heads). On
     # 30 stage-2 steps (4-frame clips, 12 objects, heap cap on): peak 3403 -> 3008 MB, 172 -> 188 s.
     recompute_heads: bool = True
-    # The share of each scan's points decoded and supervised in a step (run_clip, decode_subset).
+    # The share of each scan's points decoded and supervised in a step (run_clip, decode_subset);
+    # 0.5 halves a stage-1 step but trained object scores blind to the carried masks (its docstring).
     decode_points: float = 1.0
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
