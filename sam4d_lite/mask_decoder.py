@@ -26,7 +26,7 @@ import torch.utils.checkpoint
 from torch import nn
 
 from .prompt_encoder import LayerNorm2d
-from .prompt_fields import NUM_FIELDS
+from .prompt_fields import NUM_FIELDS, pool_fields_to_tokens
 from .sparse import sparse_gather_parent
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -188,10 +188,11 @@ class MaskDecoder(nn.Module):
       modalities: e.g. ("img", "pts"); each gets an upscaler, hypernetworks and heads.
       num_multimask: candidates returned with ``multimask=True`` (3, as SAM).
       depth, num_heads, mlp_dim: the two-way transformer's size.
+      score_evidence: the prompt fields' sums enter the object score (``score_evidence``).
     """
 
     def __init__(self, *, d_model: int, modalities: tuple[str, ...], num_multimask: int = 3,
-                 depth: int = 2, num_heads: int = 4, mlp_dim: int = 256):
+                 depth: int = 2, num_heads: int = 4, mlp_dim: int = 256, score_evidence: bool = False):
         super().__init__()
         self.modalities = tuple(modalities)
         self.num_mask_tokens = num_multimask + 1
@@ -216,6 +217,14 @@ class MaskDecoder(nn.Module):
         self.field_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor([3.0, -3.0, 1.0, 6.0])) for m in self.modalities})
         self.proto_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor(4.0)) for m in self.modalities})
         self.score_head = nn.ModuleDict({m: MLP(d_model, d_model, 1) for m in self.modalities})
+        # Field evidence for the object score (``score_evidence``): zero at init, so that a model
+        # started from a checkpoint without it (train --init) begins as that checkpoint.
+        self.evidence_proj = None
+        if score_evidence:
+            self.evidence_proj = nn.ModuleDict({m: nn.Linear(NUM_FIELDS, d_model) for m in self.modalities})
+            for lin in self.evidence_proj.values():
+                nn.init.zeros_(lin.weight)
+                nn.init.zeros_(lin.bias)
         # Training: ``mask_logits`` keeps nothing for the backward pass and runs again during it
         # (activation checkpointing). Its per-point tensors are the decoder's largest: B objects x
         # N points x D/8 for every decoder pass of a clip (see ``TrainConfig.recompute_heads``).
@@ -236,6 +245,23 @@ class MaskDecoder(nn.Module):
         proto = proto / proto.norm(dim=-1, keepdim=True).clamp(min=1e-6)
         sim = torch.einsum("bld,bd->bl", centred, proto) * inv  # (B, L) in [-1, 1]
         return prior + self.proto_gain[m] * sim * has[:, None].float()
+
+    def score_evidence(self, fields: dict[str, torch.Tensor] | None, frame: "FrameFeatures") -> dict[str, torch.Tensor]:
+        """Per modality, (B, D): what the prompt fields hold, added to the object-score token
+        before the score head. Our addition: the field channels averaged onto the stride-16 tokens
+        and summed over them (how many tokens' worth of clicks, box and mask the modality holds),
+        log1p-compressed and projected.
+
+        Why: SAM2's score token must find a mask prompt's content by attending over the tokens,
+        and trained from scratch that reading came late and not always. The same stage-1 recipe
+        with half of each scan's points decoded never learned it: its scores were the same for a
+        true and an empty mask prompt, and after stage 2 every tracked LiDAR mask was judged
+        absent (docs/HISTORY.md, sessions 17-18). A token-level sum does not depend on how many
+        points a scan holds (each token holds a mean), so it reads the same on a decoded subset."""
+        if fields is None or self.evidence_proj is None:
+            return {}
+        pooled = pool_fields_to_tokens(fields, frame)
+        return {m: self.evidence_proj[m](torch.log1p(pooled[m].sum(1))) for m in pooled}
 
     def mask_logits(self, m: str, tokens: torch.Tensor, mask_tok: torch.Tensor, frame: "FrameFeatures", sel: slice,
                     fields: torch.Tensor | None) -> torch.Tensor:
@@ -265,6 +291,7 @@ class MaskDecoder(nn.Module):
         mask_tok = tok[:, n_mod + 1: n_mod + 1 + self.num_mask_tokens]
         sel = slice(1, None) if multimask else slice(0, 1)
         masks, ious, scores = {}, {}, {}
+        evidence = self.score_evidence(fields, frame)
         for m, part in zip(mods, feat.split(lengths, dim=1)):
             f = None if fields is None else fields[m]
             if self.recompute_heads and torch.is_grad_enabled():
@@ -274,5 +301,8 @@ class MaskDecoder(nn.Module):
                 logits = self.mask_logits(m, part, mask_tok, frame, sel, f)
             masks[m] = self.upscale[m].shape_masks(logits, frame)
             ious[m] = self.iou_head[m](iou_tok)[:, sel]
-            scores[m] = self.score_head[m](tok[:, self.modalities.index(m)]).squeeze(-1)
+            score_tok = tok[:, self.modalities.index(m)]
+            if m in evidence:
+                score_tok = score_tok + evidence[m]
+            scores[m] = self.score_head[m](score_tok).squeeze(-1)
         return DecoderOutput(masks=masks, iou=ious, object_score=scores, mask_tokens=mask_tok[:, sel])

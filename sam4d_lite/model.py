@@ -79,6 +79,9 @@ class SAM4DConfig:
     use_ego_motion: bool = True
     prompt_fields: bool = True  # our addition for from-scratch CPU training, see prompt_fields.py
     carry_masks: bool = True  # our addition: previous masks as the dense prompt when tracking, see mask_carry.py
+    # Our addition: the prompt fields' token-level sums enter the object score (MaskDecoder.score_evidence).
+    # Checkpoints from before it existed load with it off (checkpoint.config_from_dict).
+    score_evidence: bool = True
     # How the image carry moves: "flow", or "still" (the ego-motion for an object whose LiDAR points
     # stand still, the flow for the others; mask_carry.warp_still, which says why "flow" stays).
     carry_warp: str = "flow"
@@ -253,7 +256,8 @@ class SAM4DLite(nn.Module):
                          use_ego_motion=cfg.use_ego_motion)
         self.prompt_encoder = PromptEncoder(d_model=D, umpe=self.umpe, modalities=mods, use_fields=cfg.prompt_fields)
         self.mask_decoder = MaskDecoder(d_model=D, modalities=mods, num_multimask=cfg.num_multimask,
-                                        depth=cfg.decoder_depth, num_heads=cfg.num_heads, mlp_dim=4 * D)
+                                        depth=cfg.decoder_depth, num_heads=cfg.num_heads, mlp_dim=4 * D,
+                                        score_evidence=cfg.score_evidence and cfg.prompt_fields)
         self.memory_encoder = MemoryEncoder(d_model=D, mem_dim=cfg.mem_dim, modalities=mods)
         self.object_pointer = ObjectPointer(d_model=D, modalities=mods)
         # Added to the memory of an object judged absent in a modality (SAM2's no_obj_embed_spatial).

@@ -183,3 +183,53 @@ def test_recomputed_mask_heads_give_the_same_gradients(seq):
         # float32 sums taken in another order (the recomputed pass): the encoder's first weights,
         # ten layers down, differ in the 4th digit
         torch.testing.assert_close(grads[1][k], grads[0][k], rtol=1e-3, atol=1e-4, msg=lambda s, k=k: f"{k}: {s}")
+
+
+def test_the_object_score_reads_the_prompt_fields_token_sums(seq):
+    """MaskDecoder.score_evidence: the score token gets a projection of log(1 + the prompt fields
+    summed over the stride-16 tokens), each token holding the mean of its points / cells. Checked
+    against a plain loop over the LiDAR voxels and the image's 4x4 cell blocks; a true and an empty
+    LiDAR mask prompt then differ in the score by exactly the projected difference."""
+    from sam4d_lite.checkpoint import config_from_dict
+    from sam4d_lite.prompt_fields import MASK, NUM_FIELDS, prompt_fields
+
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config()).eval()
+    dec = model.mask_decoder
+    with torch.no_grad():
+        f0 = model.encode_frame(FrameInput.from_sequence(seq, 0))
+        inst = seq.frames[0].point_instance
+        ids, counts = np.unique(inst[inst > 0], return_counts=True)
+        gt = torch.from_numpy(inst == ids[counts.argmax()]).float()
+        prompts = [ObjectPrompt({"pts": ModalityPrompt(mask=gt)}), ObjectPrompt({"pts": ModalityPrompt(mask=0 * gt)})]
+        fields = prompt_fields(prompts, f0, model.modalities)
+        # The reference: token means by a loop, then summed.
+        lid = f0.lidar
+        expect_pts = torch.zeros(2, NUM_FIELDS)
+        for v in range(lid.s16.num_voxels):
+            rows = torch.nonzero(lid.point_valid & (lid.point_to_s16 == v)).flatten()
+            if len(rows):
+                expect_pts += fields["pts"][:, rows].mean(1)
+        h4, w4 = f0.image.s4.shape[-2:]
+        grid = fields["img"].reshape(2, h4, w4, NUM_FIELDS)
+        expect_img = sum(grid[:, i:i + 4, j:j + 4].mean((1, 2)) for i in range(0, h4, 4) for j in range(0, w4, 4))
+        assert expect_pts[0, MASK] > 1 and expect_pts[1, MASK] == 0
+        for lin in dec.evidence_proj.values():  # zero at init: a model trained without it is unchanged
+            assert not lin.weight.any() and not lin.bias.any()
+            torch.nn.init.normal_(lin.weight)
+        ev = dec.score_evidence(fields, f0)
+        torch.testing.assert_close(ev["pts"], dec.evidence_proj["pts"](torch.log1p(expect_pts)))
+        torch.testing.assert_close(ev["img"], dec.evidence_proj["img"](torch.log1p(expect_img)))
+        # Only the score moves, and a token with the evidence gives the score the head gives it.
+        cond = model.condition(f0, [[], []])
+        out = model.decode(f0, prompts, cond)
+        for lin in dec.evidence_proj.values():
+            torch.nn.init.zeros_(lin.weight)
+        plain = model.decode(f0, prompts, cond)
+        torch.testing.assert_close(out.masks["pts"], plain.masks["pts"])
+        assert (out.object_score["pts"][0] - out.object_score["pts"][1]).abs() > 1e-3
+    # A checkpoint written before the switch existed was trained without it.
+    cfg = model.config.to_dict()
+    del cfg["score_evidence"]
+    assert config_from_dict(cfg).score_evidence is False
+    assert SAM4DLite(config_from_dict(cfg)).mask_decoder.evidence_proj is None
