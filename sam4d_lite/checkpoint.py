@@ -41,9 +41,6 @@ def config_from_dict(d: dict) -> SAM4DConfig:
     unknown = sorted(set(d) - set(known))
     if unknown:
         raise ValueError(f"checkpoint config has unknown fields {unknown}; was it written by a newer sam4d-lite?")
-    # Switches added after a checkpoint was written default to what that checkpoint was trained
-    # without (the dataclass defaults are what a new model gets).
-    d = {"score_evidence": False, **d}
     return SAM4DConfig(**d)
 
 

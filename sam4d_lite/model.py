@@ -79,9 +79,9 @@ class SAM4DConfig:
     use_ego_motion: bool = True
     prompt_fields: bool = True  # our addition for from-scratch CPU training, see prompt_fields.py
     carry_masks: bool = True  # our addition: previous masks as the dense prompt when tracking, see mask_carry.py
-    # Our addition: the prompt fields' token-level sums enter the object score (MaskDecoder.score_evidence).
-    # Checkpoints from before it existed load with it off (checkpoint.config_from_dict).
-    score_evidence: bool = True
+    # Our addition, off in the shipped model: the prompt fields' token-level sums enter the object
+    # score (MaskDecoder.score_evidence; train --score-evidence).
+    score_evidence: bool = False
     # How the image carry moves: "flow", or "still" (the ego-motion for an object whose LiDAR points
     # stand still, the flow for the others; mask_carry.warp_still, which says why "flow" stays).
     carry_warp: str = "flow"

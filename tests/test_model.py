@@ -194,7 +194,7 @@ def test_the_object_score_reads_the_prompt_fields_token_sums(seq):
     from sam4d_lite.prompt_fields import MASK, NUM_FIELDS, prompt_fields
 
     torch.manual_seed(0)
-    model = SAM4DLite(tiny_config()).eval()
+    model = SAM4DLite(tiny_config(score_evidence=True)).eval()
     dec = model.mask_decoder
     with torch.no_grad():
         f0 = model.encode_frame(FrameInput.from_sequence(seq, 0))
@@ -228,8 +228,7 @@ def test_the_object_score_reads_the_prompt_fields_token_sums(seq):
         plain = model.decode(f0, prompts, cond)
         torch.testing.assert_close(out.masks["pts"], plain.masks["pts"])
         assert (out.object_score["pts"][0] - out.object_score["pts"][1]).abs() > 1e-3
-    # A checkpoint written before the switch existed was trained without it.
+    # A checkpoint written before the switch existed (the shipped one) was trained without it.
     cfg = model.config.to_dict()
     del cfg["score_evidence"]
-    assert config_from_dict(cfg).score_evidence is False
     assert SAM4DLite(config_from_dict(cfg)).mask_decoder.evidence_proj is None
