@@ -253,11 +253,12 @@ class MaskDecoder(nn.Module):
         log1p-compressed and projected.
 
         Why: SAM2's score token must find a mask prompt's content by attending over the tokens,
-        and trained from scratch that reading came late and not always. The same stage-1 recipe
-        with half of each scan's points decoded never learned it: its scores were the same for a
-        true and an empty mask prompt, and after stage 2 every tracked LiDAR mask was judged
-        absent (docs/HISTORY.md, sessions 17-18). A token-level sum does not depend on how many
-        points a scan holds (each token holds a mean), so it reads the same on a decoded subset."""
+        and trained from scratch that reading comes late and not always. Of three from-scratch
+        runs of the recipe's stage 1, two never learned it: their scores were the same for a true
+        and an empty mask prompt, and after stage 2 every tracked LiDAR mask was judged absent
+        (docs/HISTORY.md, sessions 17-18). A token-level sum does not depend on how many points a
+        scan holds (each token holds a mean), so it reads the same on a decoded subset
+        (``train.decode_subset``)."""
         if fields is None or self.evidence_proj is None:
             return {}
         pooled = pool_fields_to_tokens(fields, frame)

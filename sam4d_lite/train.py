@@ -369,11 +369,20 @@ def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
     already lie on the surfaces). An object present in the LiDAR with none of its points drawn
     counts as absent on that frame.
 
-    Measured, and not in the shipped recipe: the recipe at 0.5 (with ``--no-recompute-heads``)
-    trained in 35.8 min (stage 1 15.5 min; 22.8 min with every point, on the same CPU), but its
-    object scores stopped reading the dense (carried) prompts: every tracked LiDAR mask was judged
-    absent (dev semi mask 56.3 / 0.0). The same stage 1 with every point reads them
-    (docs/HISTORY.md, session 17); the cause is not found."""
+    Measured, and not in the shipped recipe (docs/HISTORY.md, sessions 17-18):
+    - The recipe at 0.5 (with ``--no-recompute-heads``) trained in 35.8 min (stage 1 15.5 min; 22.8
+      min with every point, on the same CPU). But its object scores stopped reading the dense
+      (carried) prompts: every tracked LiDAR mask was judged absent (dev semi mask 56.3 / 0.0).
+    - The subset is not the cause: the recipe with every point decoded, rerun, has the same fault
+      (dev semi mask 46.4 / 0.0). Stage 1 is. There every mask prompt is a true mask of a present
+      object, so the score can learn whether a mask is given, not what it holds. One run of two
+      with every point learned to read the content, between steps 100 and 500; the other never did.
+      Their losses part by step 50: CPU float sums are not bit-reproducible across runs.
+    - ``--score-evidence`` (``MaskDecoder.score_evidence``) gives the score that content directly.
+      With it the recipe at 0.5 trained in 38.7 min at a 3.58 GB peak, and its scores read the
+      carries. It tracks better than the rerun above but worse than the shipped weights: dev semi
+      mask 66.2 / 63.2 against 72.6 / 78.3. Small objects' LiDAR masks go empty while they are
+      scored present."""
     if share >= 1.0 or feats.lidar is None:
         return feats, clip_frame
     n = feats.num_points

@@ -430,3 +430,22 @@ def test_one_cycle_is_table_a1s_schedule_and_survives_a_few_steps():
     lrs = _lrs(T.TrainConfig(steps=10, pct_start=0.1, lr=1e-3))
     assert lrs[0] == pytest.approx(1e-4) and max(lrs) > 0.8e-3 and all(np.isfinite(lrs))
     assert lrs[1:] == sorted(lrs[1:], reverse=True)
+
+
+def test_score_evidence_flag_builds_a_new_model_with_it_and_a_second_stage_keeps_it(seq_dir, tmp_path):
+    """train --score-evidence: the run's model (and its checkpoint's config) has the evidence; an
+    --init stage from that checkpoint keeps it without the flag, as it keeps the rest of the config."""
+    from sam4d_lite.checkpoint import load_checkpoint
+
+    common = ["--tiny", "--image-size", "64", "--data", str(seq_dir), "--no-rerun", "--steps", "1",
+              "--clip-len", "1", "--max-objects", "2", "--min-pixels", "4", "--min-points", "2"]
+    T.main(["--out", str(tmp_path / "s1"), "--score-evidence", *common])
+    s1 = load_checkpoint(tmp_path / "s1" / "last.pt")
+    assert s1["config"]["score_evidence"] is True
+    assert any(k.startswith("mask_decoder.evidence_proj.") for k in s1["model"])
+    T.main(["--out", str(tmp_path / "s2"), "--init", str(tmp_path / "s1" / "last.pt"), *common])
+    assert load_checkpoint(tmp_path / "s2" / "last.pt")["config"]["score_evidence"] is True
+    T.main(["--out", str(tmp_path / "plain"), *common])
+    plain = load_checkpoint(tmp_path / "plain" / "last.pt")
+    assert plain["config"]["score_evidence"] is False
+    assert not any("evidence_proj" in k for k in plain["model"])
