@@ -188,8 +188,8 @@ def test_recomputed_mask_heads_give_the_same_gradients(seq):
 def test_the_object_score_reads_the_prompt_fields_token_sums(seq):
     """MaskDecoder.score_evidence: the score token gets a projection of log(1 + the prompt fields
     summed over the stride-16 tokens), each token holding the mean of its points / cells. Checked
-    against a plain loop over the LiDAR voxels and the image's 4x4 cell blocks; a true and an empty
-    LiDAR mask prompt then differ in the score by exactly the projected difference."""
+    against a plain loop over the LiDAR voxels and the image's 4x4 cell blocks; the score head then
+    sees the decoder's score token plus exactly that projection, and the masks do not move."""
     from sam4d_lite.checkpoint import config_from_dict
     from sam4d_lite.prompt_fields import MASK, NUM_FIELDS, prompt_fields
 
@@ -220,12 +220,16 @@ def test_the_object_score_reads_the_prompt_fields_token_sums(seq):
         ev = dec.score_evidence(fields, f0)
         torch.testing.assert_close(ev["pts"], dec.evidence_proj["pts"](torch.log1p(expect_pts)))
         torch.testing.assert_close(ev["img"], dec.evidence_proj["img"](torch.log1p(expect_img)))
-        # Only the score moves, and a token with the evidence gives the score the head gives it.
+        # Only the score moves: its head's input is the token of the plain decoder plus the projection.
+        seen = []
+        hook = dec.score_head["pts"].register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
         cond = model.condition(f0, [[], []])
         out = model.decode(f0, prompts, cond)
         for lin in dec.evidence_proj.values():
             torch.nn.init.zeros_(lin.weight)
         plain = model.decode(f0, prompts, cond)
+        hook.remove()
+        torch.testing.assert_close(seen[0], seen[1] + ev["pts"])
         torch.testing.assert_close(out.masks["pts"], plain.masks["pts"])
         assert (out.object_score["pts"][0] - out.object_score["pts"][1]).abs() > 1e-3
     # A checkpoint written before the switch existed (the shipped one) was trained without it.
