@@ -44,6 +44,7 @@ import torch
 import torch.nn.functional as F
 
 from .checkpoint import atomic_torch_save, config_from_dict, load_checkpoint, load_matching
+from .mask_transfer import other
 from .memory import MemoryBank
 from .model import SAM4DConfig, SAM4DLite, TrackOutput, build_sam4d, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt
@@ -230,6 +231,15 @@ class SimConfig:
     carry_jitter: float = 0.0
     jitter_shift: float = 0.15  # the largest shift, a fraction of the mask's extent along each axis
     jitter_scale: float = 0.15  # scales drawn in [1 - s, 1 + s] about the mask's centroid
+    # Our addition (``first_prompt``): a first mask prompt gives, with this probability, the object's
+    # true mask in the other modality too, empty where the object is absent there. Why: on single
+    # frames every mask prompt is a true mask of a present object, so the object score can learn
+    # whether a mask is given instead of what it holds, and two of three from-scratch stage-1 runs
+    # did (docs/HISTORY.md, sessions 18-19); tracked, such a score keeps every emptied carry present.
+    # An empty true mask judged absent makes "a mask is given" no answer. It teaches through the
+    # training data what ``MaskDecoder.score_evidence`` hands the score head directly, and leaves
+    # the decoder as it is: with score_evidence, two runs tracked the LiDAR 12-15 points worse.
+    both_masks: float = 0.0
 
 
 CATEGORY_MODALITIES = {"both": ("img", "pts"), "img": ("img",), "pts": ("pts",)}
@@ -251,6 +261,11 @@ def first_prompt(clip_frame, o: int, rng: np.random.Generator, sim: SimConfig, m
         kind = 1
     if kind == 0:
         prompt.by_modality[m] = ModalityPrompt(mask=gt.float())
+        if sim.both_masks > 0 and len(modalities) > 1 and rng.random() < sim.both_masks:  # no draw at 0
+            k = other(m)
+            there = bool((clip_frame.img_present if k == "img" else clip_frame.pts_present)[o])
+            gt_k = clip_frame.img_gt[o] if k == "img" else clip_frame.pts_gt[o]
+            prompt.by_modality[k] = ModalityPrompt(mask=gt_k.float() * there)  # empty where the score's target is 0
     elif kind == 1:
         click = sample_click(gt, None, rng) if gt.any() else (int(rng.integers(gt.numel())), 0)
         pts = torch.as_tensor(clip_frame.input.points)
@@ -447,7 +462,9 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
                 if any(given):
                     override[m] = torch.stack([mask_to_logits(m, r.mask, feats) if g else out.masks[m][o]
                                                for o, (r, g) in enumerate(zip(rows, given))])
-                    scores[m] = scores[m].masked_fill(torch.tensor(given), 10.0)
+                    # a given mask is the truth: present where it holds the object, absent where empty
+                    holds = torch.tensor([g and bool(r.mask.any()) for r, g in zip(rows, given)])
+                    scores[m] = scores[m].masked_fill(torch.tensor(given), -10.0).masked_fill(holds, 10.0)
             entries = model.encode_memory(feats, out, is_prompted=True, masks=override or None)
             masks = {**out.masks, **override}
             prev = (feats, masks, scores)
@@ -473,6 +490,46 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
             b.add(e)
     logs = {k: v / (n if not k.startswith("depth") else T) for k, v in logs.items()}
     return total / n, logs
+
+
+@torch.no_grad()
+def score_reading(model: SAM4DLite, ds, rng: np.random.Generator, clips: int = 6, margin: float = 1.0) -> dict:
+    """Does the object score read what a mask prompt holds, or only that one is given? Our check,
+    run at the end of a training run. On ``clips`` single frames of ``ds``, every object present
+    in both modalities is prompted with its true masks in both, and again with modality m's mask
+    emptied; per modality, the mean score of each (``true``, ``empty``) and ``reads``: whether
+    ``true - empty`` is at least ``margin`` logits.
+
+    Why: a model that does not read it keeps an emptied carry present and cannot tell a carried
+    mask from its absence. Two of three from-scratch stage-1 runs of the recipe did not (their
+    LiDAR scores for the two prompts agreed to two decimals), and after stage 2 they judged every
+    tracked LiDAR mask absent (dev semi mask LiDAR 0.0; docs/HISTORY.md, sessions 17-19)."""
+    if len(model.modalities) < 2:
+        return {}
+    was = model.training
+    model.eval()
+    sums = {m: {"true": [], "empty": []} for m in model.modalities}
+    for _ in range(clips):
+        cf = ds.sample(rng).frames[0]
+        both = [o for o in range(len(cf.img_present)) if cf.img_present[o] and cf.pts_present[o]]
+        if not both:
+            continue
+        feats = model.encode_frame(cf.input)
+        cond = model.condition(feats, [[] for _ in both])
+        gt = {"img": cf.img_gt, "pts": cf.pts_gt}
+        true = [ObjectPrompt({k: ModalityPrompt(mask=gt[k][o].float()) for k in gt}) for o in both]
+        scores = model.decode(feats, true, cond).object_score
+        for m in model.modalities:
+            emptied = [ObjectPrompt({k: ModalityPrompt(mask=gt[k][o].float() * (k != m)) for k in gt}) for o in both]
+            sums[m]["true"] += scores[m].tolist()
+            sums[m]["empty"] += model.decode(feats, emptied, cond).object_score[m].tolist()
+    model.train(was)
+    out = {}
+    for m, v in sums.items():
+        if v["true"]:
+            t, e = float(np.mean(v["true"])), float(np.mean(v["empty"]))
+            out[m] = {"true": round(t, 3), "empty": round(e, 3), "reads": t - e >= margin, "objects": len(v["true"])}
+    return out
 
 
 # ---------------------------------------------------------------------------------- the loop
@@ -525,6 +582,7 @@ class TrainConfig:
             "voxel_size": (self.voxel_size >= 0, ">= 0 (0: the model config's)"),
             "decode_points": (0 < self.decode_points <= 1, "in (0, 1]"),
             "sim.carry_drop": (0 <= self.sim.carry_drop <= 1, "in [0, 1]"),
+            "sim.both_masks": (0 <= self.sim.both_masks <= 1, "in [0, 1]"),
             "sim.carry_none": (0 <= self.sim.carry_none <= 1, "in [0, 1]"),
             "sim.carry_jitter": (0 <= self.sim.carry_jitter <= 1, "in [0, 1]"),
             "sim.jitter_shift": (0 <= self.sim.jitter_shift <= 1, "in [0, 1]"),
@@ -599,13 +657,15 @@ def prepare_sequences(data: str | None, cache: Path, tc: TrainConfig, labels: st
 def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labels: str = "truth",
           pseudo_dir: str | None = None, resume: bool = False, device: str = "cpu",
           model_config: SAM4DConfig | None = None, rerun: bool = True, progress: bool = True,
-          stop_after: int | None = None, init: str | Path | None = None) -> tuple[Path, SAM4DLite]:
+          stop_after: int | None = None, init: str | Path | None = None,
+          check_scores: bool = True) -> tuple[Path, SAM4DLite]:
     """Train; returns the checkpoint path (``out_dir/last.pt``) and the trained model.
 
     ``stop_after`` ends the run after that many steps without finishing the schedule, as an
     interruption would (tests of ``resume`` use it). ``init``: start from the weights (and model
     config) of a checkpoint, with a fresh optimizer and schedule: a second training stage or a
-    fine-tuning (Table 3)."""
+    fine-tuning (Table 3). ``check_scores``: when the run ends, ``score_reading`` goes into the
+    checkpoint and is printed, with a warning where the LiDAR's object score does not read it."""
     import torch.distributed as dist
     from tqdm import tqdm
 
@@ -716,6 +776,19 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
                     "scheduler": sched.state_dict(), "step": step + 1, "torch_rng": torch.get_rng_state(),
                     "train_config": asdict(tc), "train_seconds": train_seconds, "peak_rss_mb": peak_rss_mb(),
                 }, ckpt_path)
+    if rank == 0 and check_scores and start < tc.steps and (stop_after is None or start + stop_after >= tc.steps):
+        reading = score_reading(model, ds, np.random.default_rng((tc.seed, tc.steps, 99)))
+        if reading:
+            state = load_checkpoint(ckpt_path)
+            state["score_reading"] = reading
+            atomic_torch_save(state, ckpt_path)
+            print("object score, true mask prompt vs emptied: " +
+                  "; ".join(f"{m} {v['true']:.2f} vs {v['empty']:.2f}" for m, v in reading.items()))
+            blind = [m for m, v in reading.items() if not v["reads"] and m == "pts"]
+            if blind:
+                print(f"WARNING: the {'/'.join(blind)} object score does not read what a mask prompt holds "
+                      "(train.score_reading): tracked, this model keeps an emptied carry as present or loses "
+                      "every carried mask. Train this stage again with another --seed.")
     if world > 1:
         dist.barrier()
     return ckpt_path, model
@@ -828,6 +901,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-rerun", action="store_true")
     p.add_argument("--carry-drop", type=float, default=SimConfig.carry_drop,
                    help="probability that a tracked object's carried mask is emptied in one modality")
+    p.add_argument("--both-masks", type=float, default=SimConfig.both_masks,
+                   help="probability that a first mask prompt also gives the other modality's true mask, empty "
+                        "where the object is absent there (SimConfig.both_masks; stage 1 of the recipe)")
     p.add_argument("--carry-none", type=float, default=SimConfig.carry_none,
                    help="probability that a tracked object gets no carried mask at all (tracked from memory alone)")
     p.add_argument("--carry-jitter", type=float, default=SimConfig.carry_jitter,
@@ -856,7 +932,7 @@ def main(argv: list[str] | None = None) -> None:
                         if f.type in ("int", "float", int, float) and f.name != "image_size"},
                      variant=a.variant, image_size=a.image_size, split=a.split, recompute_encoders=a.recompute_encoders,
                      recompute_heads=a.recompute_heads,
-                     sim=SimConfig(carry_drop=a.carry_drop, carry_none=a.carry_none, carry_jitter=a.carry_jitter,
+                     sim=SimConfig(carry_drop=a.carry_drop, both_masks=a.both_masks, carry_none=a.carry_none, carry_jitter=a.carry_jitter,
                                    jitter_shift=a.jitter_shift, jitter_scale=a.jitter_scale))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:

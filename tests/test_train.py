@@ -301,6 +301,32 @@ def test_first_prompt_stays_in_the_modalities_of_its_category():
         assert seen == allowed, cat
 
 
+def test_both_masks_gives_the_other_modalitys_true_mask_empty_where_absent():
+    from types import SimpleNamespace
+
+    from sam4d_lite.model import FrameInput
+
+    pts = torch.randn(50, 3).numpy()
+    cf = SimpleNamespace(img_present=torch.tensor([True, True]), pts_present=torch.tensor([True, False]),
+                         img_gt=torch.zeros(2, 8, 8, dtype=torch.bool), pts_gt=torch.zeros(2, 50, dtype=torch.bool),
+                         input=FrameInput(0, np.eye(4), pts))
+    cf.img_gt[:, 2:5, 2:5] = True
+    cf.pts_gt[0, :10] = True
+    cf.pts_gt[1, 20:23] = True  # 3 points: under the visibility threshold, so absent (pts_present False)
+    masks_only = (1.0, 0.0, 0.0)
+    for o, want_pts in ((0, cf.pts_gt[0].float()), (1, torch.zeros(50))):
+        pr = T.first_prompt(cf, o, np.random.default_rng(0), T.SimConfig(first_prompt_probs=masks_only, both_masks=1.0),
+                            ("img", "pts"), 8, "img")
+        assert torch.equal(pr.by_modality["img"].mask, cf.img_gt[o].float())
+        assert torch.equal(pr.by_modality["pts"].mask, want_pts), o
+    for i in range(10):  # at 0, the default (the paper's), a mask prompt stays in one modality
+        pr = T.first_prompt(cf, 0, np.random.default_rng(i), T.SimConfig(first_prompt_probs=masks_only),
+                            ("img", "pts"), 8, "both")
+        assert len(pr.by_modality) == 1
+    with pytest.raises(ValueError, match=r"TrainConfig.sim.both_masks \(--both-masks\)"):
+        T.TrainConfig(sim=T.SimConfig(both_masks=2.0))
+
+
 def test_recomputed_encoders_give_the_same_loss_and_gradients(seq_dir):
     torch.manual_seed(0)
     model = SAM4DLite(T.tiny_config(image_size=64))
@@ -449,3 +475,40 @@ def test_score_evidence_flag_builds_a_new_model_with_it_and_a_second_stage_keeps
     plain = load_checkpoint(tmp_path / "plain" / "last.pt")
     assert plain["config"]["score_evidence"] is False
     assert not any("evidence_proj" in k for k in plain["model"])
+
+
+def test_score_reading_tells_a_score_that_reads_the_mask_from_one_that_only_sees_it_given(seq_dir, tmp_path):
+    model = SAM4DLite(T.tiny_config(image_size=64)).eval()
+    ds = ClipDataset([seq_dir], clip_len=1, max_objects=4, image_size=64, augment=False, min_pixels=10, min_points=5)
+    plain = model.decode
+    seen = []
+
+    def scripted(reads):  # the object score of a scripted decoder: 3 where the modality's mask holds something
+        def decode(feats, prompts, cond, multimask=False):
+            out = plain(feats, prompts, cond, multimask)
+            seen.extend(prompts)
+            for m in model.modalities:
+                holds = torch.tensor([float(p.by_modality[m].mask.any()) for p in prompts])
+                out.object_score[m] = 3.0 * holds if reads[m] else torch.full_like(holds, 3.0)
+            return out
+        return decode
+
+    for reads in ({"img": True, "pts": True}, {"img": False, "pts": True}, {"img": True, "pts": False}):
+        model.decode = scripted(reads)
+        got = T.score_reading(model, ds, np.random.default_rng(0), clips=3)
+        assert set(got) == {"img", "pts"} and all(v["objects"] > 0 for v in got.values())
+        for m in model.modalities:
+            assert got[m]["reads"] == reads[m], (reads, got)
+            assert got[m]["true"] == 3.0 and got[m]["empty"] == (0.0 if reads[m] else 3.0)
+    # every prompt gives both modalities a mask; the emptied passes empty exactly one of them
+    kinds = {tuple(bool(p.by_modality[m].mask.any()) for m in ("img", "pts")) for p in seen}
+    assert kinds == {(True, True), (False, True), (True, False)}, kinds
+    model.decode = plain
+    assert model.training is False
+    # a finished run stores it in its checkpoint and says it; a cut one does not
+    kw = dict(data=str(seq_dir), model_config=T.tiny_config(image_size=64), rerun=False, progress=False)
+    T.train(tiny_train_config(), tmp_path / "cut", stop_after=2, **kw)
+    assert "score_reading" not in torch.load(tmp_path / "cut" / "last.pt", weights_only=False)
+    T.train(tiny_train_config(steps=2), tmp_path / "run", **kw)
+    ck = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
+    assert set(ck["score_reading"]) == {"img", "pts"} and ck["step"] == 2
