@@ -258,7 +258,13 @@ class MaskDecoder(nn.Module):
         and an empty mask prompt, and after stage 2 every tracked LiDAR mask was judged absent
         (docs/HISTORY.md, sessions 17-18). A token-level sum does not depend on how many points a
         scan holds (each token holds a mean), so it reads the same on a decoded subset
-        (``train.decode_subset``)."""
+        (``train.decode_subset``).
+
+        Measured, and off in the shipped model and the recipe: its models read the carries, but
+        track the LiDAR worse (dev semi mask LiDAR 66.1 with every point decoded, 63.2 with half,
+        against 77.9 for a stage 1 that learned to read the mask on its own; session 19). A score
+        handed the sums need not read the dense prompt through the tokens, and the masks seem to
+        lose with it. ``train --both-masks`` teaches the reading through the data instead."""
         if fields is None or self.evidence_proj is None:
             return {}
         pooled = pool_fields_to_tokens(fields, frame)

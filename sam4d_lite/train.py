@@ -397,7 +397,8 @@ def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
       With it the recipe at 0.5 trained in 38.7 min at a 3.58 GB peak, and its scores read the
       carries. It tracks better than the rerun above but worse than the shipped weights: dev semi
       mask 66.2 / 63.2 against 72.6 / 78.3. Small objects' LiDAR masks go empty while they are
-      scored present."""
+      scored present. With every point and ``--score-evidence`` too (70.7 / 66.1, session 19): the
+      evidence path, not the subset, costs the LiDAR; ``SimConfig.both_masks`` is the recipe's fix."""
     if share >= 1.0 or feats.lidar is None:
         return feats, clip_frame
     n = feats.num_points
