@@ -782,7 +782,7 @@ def build_predictor(checkpoint: str | None, variant: str, device: str, carry_war
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
     (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``carry_blend``,
     ``lidar_support``, ``lift_clicks``, ``still_geometry``, ``cluster_bound``, ``cluster_fill``,
-    ``image_size``); ``carry_warp``
+    ``image_window``, ``image_size``); ``carry_warp``
     overrides the config's."""
     from .checkpoint import config_from_dict, load_checkpoint
     from .model import SAM4DLite
@@ -806,7 +806,8 @@ def _predictor(args, checkpoint: str | None, variant: str):
                            cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
                            lidar_support=args.lidar_support, lift_clicks=not args.no_lift_clicks,
                            still_geometry=args.still_geometry, cluster_bound=args.cluster_bound,
-                           cluster_fill=args.cluster_fill, image_size=args.image_size, carry_warp=args.carry_warp)
+                           cluster_fill=args.cluster_fill, image_window=args.image_window, image_size=args.image_size,
+                           carry_warp=args.carry_warp)
 
 
 def evaluate(args) -> dict:
@@ -887,6 +888,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-cluster-fill", dest="cluster_fill", action="store_false",
                    help="do not complete a tracked LiDAR mask over the rest of the surfaces it mostly holds "
                         "(SAM4DPredictor(cluster_fill=False): the decoder's masks)")
+    p.add_argument("--image-window", action="store_true",
+                   help="lower a tracked image mask's cells outside a window around its carried mask "
+                        "(SAM4DPredictor(image_window=True); off by default)")
     p.add_argument("--no-lift-clicks", action="store_true",
                    help="do not add an image click's LiDAR point as a LiDAR click (the paper's predictor)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,

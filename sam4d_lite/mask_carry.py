@@ -38,6 +38,7 @@ decoder a starting point.
 from __future__ import annotations
 
 import itertools
+import math
 
 import cv2
 import numpy as np
@@ -472,3 +473,37 @@ def carry_prompts(prev_masks: dict[str, torch.Tensor], prev_scores: dict[str, to
                                         relative_pose(pose, prev_pose), *camera, image_size)[0]
     B = next(iter(per_mod.values())).shape[0] if per_mod else 0
     return [ObjectPrompt({m: ModalityPrompt(mask=p[b]) for m, p in per_mod.items()}) for b in range(B)]
+
+
+# ---------------------------------------------------------------------- the image window
+WINDOW_GROW = 0.5  # a tracked image mask may reach this share of its carry's extent beyond the carry's box
+WINDOW_PAD = 2  # ... and this many stride-4 cells more: a flow a few pixels off, an object a cell wide
+
+
+def carry_window(carried: torch.Tensor, grow: float = WINDOW_GROW, pad: int = WINDOW_PAD) -> torch.Tensor | None:
+    """The cells (h, w) bool that a tracked image mask may hold on this frame, from its carried
+    mask ``carried`` (h, w) probabilities: the box of the cells over 0.5, widened on every side by
+    ``grow`` times its longer side plus ``pad`` cells. None when no cell is over 0.5 (the object
+    was judged absent or lost: it may be found anywhere).
+
+    Why: between two frames 0.1 s apart an object's image moves by the flow that carried its mask,
+    and grows by a few percent (a car 5 m away closing at 10 m/s, the fastest the scenes hold near
+    the camera, by 25%). A tracked mask far outside that window is the decoder spreading onto the
+    background, not the object: a far object a few cells wide, whose carry fades frame by frame,
+    is then taken for the road or a wall beside it (test 1:65, 10 cells at 80 x 80, became 136 in
+    one frame and 545 by the end, and its LiDAR was never picked up). The window is the image's
+    counterpart of ``bound_clusters``; it needs no depth, the carry has already moved.
+    """
+    if carried.ndim != 2:
+        raise ValueError(f"carry_window: `carried` must be (h, w) probabilities, got shape {tuple(carried.shape)}")
+    if grow < 0 or pad < 0:
+        raise ValueError(f"carry_window: `grow` and `pad` must be >= 0, got {grow!r} and {pad!r}")
+    on = carried > 0.5
+    rows, cols = on.any(1).nonzero()[:, 0], on.any(0).nonzero()[:, 0]
+    if not len(rows):
+        return None
+    y0, y1, x0, x1 = int(rows[0]), int(rows[-1]), int(cols[0]), int(cols[-1])
+    m = int(math.ceil(grow * max(y1 - y0 + 1, x1 - x0 + 1))) + int(pad)
+    window = torch.zeros_like(on)
+    window[max(0, y0 - m): y1 + m + 1, max(0, x0 - m): x1 + m + 1] = True
+    return window

@@ -29,7 +29,7 @@ import torch
 import torch.nn.functional as F
 
 from . import geometry
-from .mask_carry import bound_clusters, mask_points, mask_width, still_mask
+from .mask_carry import bound_clusters, carry_window, mask_points, mask_width, still_mask
 from .mask_transfer import MIN_SOURCE, holds_object, holds_objects, lidar_support, lift_clicks, other, transfer
 from .memory import MemoryBank
 from .model import NO_OBJ_LOGIT, FrameFeatures, FrameInput, SAM4DLite, TrackOutput, camera_to_model_pixels, mask_to_logits
@@ -233,6 +233,16 @@ class SAM4DPredictor:
         the object (dev 0:66, a parked car with a bush against it: LiDAR 0.90 -> 0.76, the bush joins).
         Both also act on a corrected frame whose prompt gives nothing in the LiDAR, seeded by the
         frame's LiDAR mask before the correction (``_bound_correction``, session 17).
+      image_window: a tracked frame's image mask keeps only the cells inside a window around its
+        carried image mask (the carry's box widened by half its longer side and 2 cells,
+        ``mask_carry.carry_window``); the rest are lowered to at most -10 (our addition, off by
+        default). Applied to both decoder passes, before ``carry_blend``, so what is stored, carried
+        and remembered is the windowed mask. It stops a far object's fading mask from spreading onto
+        the road around it (test 1:65 of a retrained model: 10 cells, then 136 and 545), but not the
+        fading itself. Semi-supervised, first-frame mask, image / LiDAR mIoU: session 19's retrained
+        model dev 71.0 / 79.4 -> 71.8 / 80.2 (its objects first seen by the camera alone 58.7 / 64.0 ->
+        60.7 / 66.2), test 76.2 / 86.2 -> 77.2 / 86.9; the shipped weights dev 72.6 / 78.3 -> 72.7 /
+        78.2, test 80.5 / 87.8 -> 79.9 / 87.3. Not a help to the shipped weights, so off.
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
@@ -245,7 +255,8 @@ class SAM4DPredictor:
                  non_overlap: bool | str = True, cross_rounds: int = CROSS_ROUNDS, cross_pickup: bool = True,
                  cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
                  lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, still_geometry: bool = True,
-                 cluster_bound: bool = True, cluster_fill: bool = True, image_size: int | None = None):
+                 cluster_bound: bool = True, cluster_fill: bool = True, image_window: bool = False,
+                 image_size: int | None = None):
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -277,6 +288,9 @@ class SAM4DPredictor:
         if not isinstance(cluster_fill, (bool, np.bool_)):
             raise ValueError(f"cluster_fill must be a bool, got {cluster_fill!r}")
         self.cluster_fill = bool(cluster_fill) and both
+        if not isinstance(image_window, (bool, np.bool_)):
+            raise ValueError(f"image_window must be a bool, got {image_window!r}")
+        self.image_window = bool(image_window) and "img" in model.modalities
         self.lift_clicks = bool(lift_clicks) and both
         cfg = model.config
         self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
@@ -649,6 +663,18 @@ class SAM4DPredictor:
                 seeds = seeds | (transfer(img[None].float(), "img", "pts", frame)[0] > 0.5)
             self._bound_row(frame, out.masks["pts"][b], seeds)
 
+    def _bound_image(self, out: TrackOutput, carried: list[ObjectPrompt | None]) -> None:
+        """``image_window``: each tracked image mask's cells outside its carry's window
+        (``mask_carry.carry_window``) lowered to at most -10, as ``_bound_lidar`` lowers a dropped
+        point; in place. An object whose carry holds no cell over 0.5 keeps its mask."""
+        for b, c in enumerate(carried):
+            if c is None:
+                continue
+            window = carry_window(c.by_modality["img"].mask)
+            if window is not None:
+                lg = out.masks["img"][b]
+                lg[~window] = lg[~window].clamp(max=-10.0)
+
     def _bound_row(self, frame: FrameFeatures, lg: torch.Tensor, seeds: torch.Tensor) -> None:
         """One object's LiDAR logits ``lg`` (N,), bounded and filled from ``seeds`` (N,) bool; in
         place, and not at all from fewer than ``MIN_SOURCE`` seeds."""
@@ -726,10 +752,14 @@ class SAM4DPredictor:
                 bound = self.cluster_bound or self.cluster_fill
                 if bound:  # first: the image's second pass is prompted with the bounded LiDAR mask
                     self._bound_lidar(frame, out, prompts)
+                if self.image_window:  # and with the windowed image mask
+                    self._bound_image(out, prompts)
                 if self.cross_refine:
                     out = self._cross_refine(frame, out, cond)
                     if bound and "pts" in self.cross_refine:  # the LiDAR took its second pass: bound that
                         self._bound_lidar(frame, out, prompts)
+                    if self.image_window and "img" in self.cross_refine:
+                        self._bound_image(out, prompts)
                 if self.lidar_support:
                     self._add_lidar_support(frame, out)
                 if self.carry_blend:

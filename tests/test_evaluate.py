@@ -151,13 +151,15 @@ def test_the_cli_hands_its_predictor_rules_on(setup, monkeypatch):
     made = []
     monkeypatch.setattr(E, "build_predictor", lambda *a, **k: made.append(spy(*a, **k)) or made[-1])
     E.main([*common, "--carry-blend", "img=0.5", "pts=0", "--non-overlap", "output", "--lidar-support", "0",
-            "--carry-warp", "still", "--no-still-geometry", "--no-cluster-bound", "--no-cluster-fill"])
+            "--carry-warp", "still", "--no-still-geometry", "--no-cluster-bound", "--no-cluster-fill",
+            "--image-window"])
     E.main([*common, "--carry-blend"])
     E.main(common)
     assert seen[0]["carry_blend"] == {"img": 0.5, "pts": 0.0} and seen[0]["non_overlap"] == "output"
     assert seen[0]["lidar_support"] == 0 and not seen[0]["still_geometry"] and seen[2]["still_geometry"]
     assert not seen[0]["cluster_bound"] and seen[2]["cluster_bound"] and made[2].cluster_bound
     assert not seen[0]["cluster_fill"] and seen[2]["cluster_fill"] and made[2].cluster_fill
+    assert seen[0]["image_window"] and made[0].image_window and not made[2].image_window
     assert made[0].model.config.carry_warp == "still" and made[2].model.config.carry_warp == "flow"
     assert seen[1]["carry_blend"] == {}  # the decoder's logits alone
     assert seen[2]["carry_blend"] is None and seen[2]["non_overlap"] == "track"  # the predictor's defaults

@@ -11,10 +11,13 @@ from sam4d_lite.mask_carry import (
     BOUND_LINK,
     BOUND_PAD,
     FILL_SHARE,
+    WINDOW_GROW,
+    WINDOW_PAD,
     bound_clusters,
     carry_bound,
     carry_points,
     carry_prompts,
+    carry_window,
     image_flow,
     model_gray,
     warp_by_flow,
@@ -448,3 +451,32 @@ def test_bound_clusters_fills_the_hole_in_a_car_and_nothing_it_holds_little_of()
     assert torch.equal(fill, _clusters_reference(mask, seeds, points, BOUND_LINK, BOUND_GROUND, BOUND_PAD)[1])
     with pytest.raises(ValueError, match="fill_share"):
         bound_clusters(mask, seeds, points, fill_share=0.0)
+
+
+def test_carry_window_is_the_carrys_box_dilated_by_its_grown_side():
+    """The window against OpenCV: the box of the carry's cells over 0.5, filled, dilated by a square
+    of half-side ``ceil(grow * longer side) + pad``; on random carries, clipped at the edges."""
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+        h, w = 24, 32
+        carried = torch.zeros(h, w)
+        y, x = rng.integers(0, h - 3), rng.integers(0, w - 3)
+        dy, dx = rng.integers(1, 12, size=2)
+        carried[y: y + dy, x: x + dx] = torch.as_tensor(rng.uniform(0.2, 1.0, (min(dy, h - y), min(dx, w - x))), dtype=torch.float32)
+        grow, pad = (WINDOW_GROW, WINDOW_PAD) if trial % 2 else (rng.uniform(0, 1), int(rng.integers(0, 4)))
+        on = carried.numpy() > 0.5
+        got = carry_window(carried, grow, pad)
+        if not on.any():
+            assert got is None
+            continue
+        ys, xs = np.nonzero(on)
+        box = np.zeros((h, w), np.uint8)
+        box[ys.min(): ys.max() + 1, xs.min(): xs.max() + 1] = 1
+        r = int(np.ceil(grow * max(np.ptp(ys) + 1, np.ptp(xs) + 1))) + pad
+        want = cv2.dilate(box, np.ones((2 * r + 1, 2 * r + 1), np.uint8), borderValue=0).astype(bool)
+        assert np.array_equal(got.numpy(), want), trial
+    assert carry_window(torch.full((8, 8), 0.4)) is None  # nothing over 0.5: judged absent, no window
+    with pytest.raises(ValueError, match="carried"):
+        carry_window(torch.zeros(1, 8, 8))
+    with pytest.raises(ValueError, match="grow"):
+        carry_window(torch.ones(8, 8), grow=-1)

@@ -612,3 +612,45 @@ def test_cluster_fill_completes_a_hole_the_decoder_leaves_in_a_tracked_car(seq, 
         assert float(back.float().mean()) > 0.9, float(back.float().mean())  # a stray point may be a cluster alone
         others = torch.as_tensor(np.isin(seq.frames[t].point_instance, [c for c in cars if c != a]))
         assert (lg[others] < 0).all() and (ref[others] < 0).all()
+
+
+def test_image_window_lowers_a_tracked_image_mask_spread_far_from_its_carry(seq, monkeypatch):
+    """The decoder returns a 2 x 2 cell blob on every frame and, on tracked frames, a second block
+    across the image as well. With ``image_window`` that block's cells are lowered (their logits at
+    most -10 before the carry blend, negative after it) and the blob stays as the plain run has it;
+    without it the block stays. The prompted frame is the decoder's either way."""
+    with pytest.raises(ValueError, match="image_window"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), image_window="yes")
+    assert not SAM4DPredictor(SAM4DLite(tiny_config(modalities=("pts",))), image_window=True).image_window
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config())
+    real = model.decode
+    blob, block = (slice(2, 4), slice(2, 4)), (slice(10, 16), slice(10, 16))
+
+    def decode(frame, prompts, cond, **kw):
+        out = real(frame, prompts, cond, **kw)
+        img = torch.full_like(out.masks["img"], -5.0)
+        img[(slice(None), *blob)] = 5.0
+        if frame.frame_idx > 0:
+            img[(slice(None), *block)] = 5.0
+        out.masks["img"] = img
+        out.masks["pts"] = torch.full_like(out.masks["pts"], -5.0)
+        out.object_score = {m: torch.full_like(s, 3.0) for m, s in out.object_score.items()}
+        return out
+
+    monkeypatch.setattr(model, "decode", decode)
+    given = np.zeros(seq.frames[0].instance_maps["FRONT"].shape, bool)  # 64 x 96 camera, 64 px model image
+    given[8:16, 12:24] = True  # the blob's cells
+    runs = {}
+    for on in (False, True):
+        pred = SAM4DPredictor(model, image_window=on)
+        state = pred.init_state(seq)
+        oid = 1
+        pred.add_new_mask(state, 0, oid, given, modality="img")
+        list(pred.propagate_in_video(state, max_frame_num_to_track=2))
+        runs[on] = {t: r.logits["img"].float() for t, r in state.objects[oid].results.items()}
+    assert torch.equal(runs[False][0], runs[True][0])
+    for t in (1, 2):
+        assert (runs[False][t][block] > 0).all()
+        assert (runs[True][t][block] < 0).all()
+        assert torch.equal(runs[True][t][blob], runs[False][t][blob]) and (runs[True][t][blob] > 0).all()
