@@ -241,7 +241,8 @@ class SAM4DPredictor:
         the road around it (test 1:65 of a retrained model: 10 cells, then 136 and 545), but not the
         fading itself. Semi-supervised, first-frame mask, image / LiDAR mIoU: session 19's retrained
         model dev 71.0 / 79.4 -> 71.8 / 80.2 (its objects first seen by the camera alone 58.7 / 64.0 ->
-        60.7 / 66.2), test 76.2 / 86.2 -> 77.2 / 86.9; the shipped weights dev 72.6 / 78.3 -> 72.7 /
+        60.7 / 66.2), test 76.2 / 86.2 -> 77.2 / 86.9; session 17's stage 1 with session 19's stage 2 dev
+        71.5 / 77.9 -> 71.7 / 78.3; the shipped weights dev 72.6 / 78.3 -> 72.7 /
         78.2, test 80.5 / 87.8 -> 79.9 / 87.3. Not a help to the shipped weights, so off.
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
