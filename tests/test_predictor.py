@@ -641,11 +641,10 @@ def test_image_window_lowers_a_tracked_image_mask_spread_far_from_its_carry(seq,
     monkeypatch.setattr(model, "decode", decode)
     given = np.zeros(seq.frames[0].instance_maps["FRONT"].shape, bool)  # 64 x 96 camera, 64 px model image
     given[8:16, 12:24] = True  # the blob's cells
-    runs = {}
+    oid, runs = 1, {}
     for on in (False, True):
         pred = SAM4DPredictor(model, image_window=on)
         state = pred.init_state(seq)
-        oid = 1
         pred.add_new_mask(state, 0, oid, given, modality="img")
         list(pred.propagate_in_video(state, max_frame_num_to_track=2))
         runs[on] = {t: r.logits["img"].float() for t, r in state.objects[oid].results.items()}
