@@ -239,6 +239,8 @@ class SimConfig:
     # An empty true mask judged absent makes "a mask is given" no answer. It teaches through the
     # training data what ``MaskDecoder.score_evidence`` hands the score head directly, and leaves
     # the decoder as it is: with score_evidence, two runs tracked the LiDAR 12-15 points worse.
+    # Measured at 0.5: 1 of 4 stage-1 runs learned the LiDAR reading (sessions 19-20), as 1 of 3
+    # did without it, so the default stays 0; ``score_reading`` is the check that holds.
     both_masks: float = 0.0
 
 
@@ -398,7 +400,8 @@ def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
       carries. It tracks better than the rerun above but worse than the shipped weights: dev semi
       mask 66.2 / 63.2 against 72.6 / 78.3. Small objects' LiDAR masks go empty while they are
       scored present. With every point and ``--score-evidence`` too (70.7 / 66.1, session 19): the
-      evidence path, not the subset, costs the LiDAR; ``SimConfig.both_masks`` is the recipe's fix."""
+      evidence path, not the subset, costs the LiDAR (``SimConfig.both_masks`` was tried against the
+      blind scores: 1 of 4 runs read; ``score_reading`` tells a blind run at its end)."""
     if share >= 1.0 or feats.lidar is None:
         return feats, clip_frame
     n = feats.num_points
@@ -785,9 +788,8 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
             atomic_torch_save(state, ckpt_path)
             print("object score, true mask prompt vs emptied: " +
                   "; ".join(f"{m} {v['true']:.2f} vs {v['empty']:.2f}" for m, v in reading.items()))
-            blind = [m for m, v in reading.items() if not v["reads"] and m == "pts"]
-            if blind:
-                print(f"WARNING: the {'/'.join(blind)} object score does not read what a mask prompt holds "
+            if "pts" in reading and not reading["pts"]["reads"]:
+                print("WARNING: the pts object score does not read what a mask prompt holds "
                       "(train.score_reading): tracked, this model keeps an emptied carry as present or loses "
                       "every carried mask. Train this stage again with another --seed.")
     if world > 1:
