@@ -38,7 +38,10 @@ def test_train_step_forecasts_the_recipe_from_its_step_times(capsys):
     for name, stage in mod.STAGES.items():
         r = res[name]
         assert r["sec_per_step"] > 0 and r["recipe_steps"] == stage["steps"]
-        assert abs(r["stage_minutes"] - r["sec_per_step"] * stage["steps"] / 60) <= 0.05
+        # Both figures are rounded (seconds to 3 places, minutes to 1), so they agree within
+        # half a unit of each rounding: 0.05 min plus 0.0005 s times the steps.
+        slack = 0.05 + 0.0005 * stage["steps"] / 60 + 1e-9
+        assert abs(r["stage_minutes"] - r["sec_per_step"] * stage["steps"] / 60) <= slack
     assert abs(res["recipe_minutes"] - res["stage1"]["stage_minutes"] - res["stage2"]["stage_minutes"]) <= 0.01
     assert res["peak_rss_mb"] > 0 and '"recipe_minutes"' in capsys.readouterr().out
 
