@@ -189,10 +189,13 @@ class MaskDecoder(nn.Module):
       num_multimask: candidates returned with ``multimask=True`` (3, as SAM).
       depth, num_heads, mlp_dim: the two-way transformer's size.
       score_evidence: the prompt fields' sums enter the object score (``score_evidence``).
+      score_from_mask: the decoded mask's peak logit and soft area enter the object score
+        (``mask_evidence``).
     """
 
     def __init__(self, *, d_model: int, modalities: tuple[str, ...], num_multimask: int = 3,
-                 depth: int = 2, num_heads: int = 4, mlp_dim: int = 256, score_evidence: bool = False):
+                 depth: int = 2, num_heads: int = 4, mlp_dim: int = 256, score_evidence: bool = False,
+                 score_from_mask: bool = False):
         super().__init__()
         self.modalities = tuple(modalities)
         self.num_mask_tokens = num_multimask + 1
@@ -223,6 +226,13 @@ class MaskDecoder(nn.Module):
         if score_evidence:
             self.evidence_proj = nn.ModuleDict({m: nn.Linear(NUM_FIELDS, d_model) for m in self.modalities})
             for lin in self.evidence_proj.values():
+                nn.init.zeros_(lin.weight)
+                nn.init.zeros_(lin.bias)
+        # Mask evidence for the object score (``mask_evidence``), zero at init for the same reason.
+        self.mask_evidence_proj = None
+        if score_from_mask:
+            self.mask_evidence_proj = nn.ModuleDict({m: nn.Linear(2, d_model) for m in self.modalities})
+            for lin in self.mask_evidence_proj.values():
                 nn.init.zeros_(lin.weight)
                 nn.init.zeros_(lin.bias)
         # Training: ``mask_logits`` keeps nothing for the backward pass and runs again during it
@@ -270,6 +280,31 @@ class MaskDecoder(nn.Module):
         pooled = pool_fields_to_tokens(fields, frame)
         return {m: self.evidence_proj[m](torch.log1p(pooled[m].sum(1))) for m in pooled}
 
+    @staticmethod
+    def mask_evidence(logits: torch.Tensor) -> torch.Tensor:
+        """(B, K, ...) mask logits -> (B, 2): the peak logit over every candidate and pixel / point
+        (clamped to +-20, over 10) and log(1 + soft area), the summed sigmoid, meaned over the
+        candidates (over 5). Gradient stopped. With ``score_from_mask`` their projection is added to
+        the object-score token before the score head. Our addition.
+
+        Why: SAM2's score token must find a mask prompt's content by attending over the tokens, and
+        trained from scratch that reading comes late and not always: 5 of 7 stage-1 runs of the
+        recipe gave a LiDAR score the same for a true and an emptied mask prompt (``train.
+        score_reading``; docs/HISTORY.md, sessions 17-20). Their masks read it all the same, as the
+        prompt fields' mask gain puts the prompt into the logits from the first step: a blind run's
+        LiDAR peak logit is 6.97 with the true mask and 0.74 with it emptied (a reading run: 5.75 /
+        -0.12). So the score is handed what its own mask decoder says, where
+        ``score_evidence`` hands it the prompt. The gradient is stopped so that the score's loss
+        does not shape the masks; they are trained by the mask losses alone.
+
+        The area counts decoded points: on a decoded subset of a scan (``train.decode_subset``) it
+        is smaller by log(1 / share), 0.69 at 0.5, against a spread of ~1 between true and emptied
+        prompts; the peak does not depend on it."""
+        lg = logits.detach().flatten(2)
+        peak = lg.amax(dim=(1, 2)).clamp(-20.0, 20.0) / 10.0
+        area = torch.log1p(torch.sigmoid(lg).sum(-1)).mean(1) / 5.0
+        return torch.stack([peak, area], dim=-1)
+
     def mask_logits(self, m: str, tokens: torch.Tensor, mask_tok: torch.Tensor, frame: "FrameFeatures", sel: slice,
                     fields: torch.Tensor | None) -> torch.Tensor:
         """(B, K, L) logits of modality m: its tokens upscaled to every pixel / point, dotted with
@@ -311,5 +346,7 @@ class MaskDecoder(nn.Module):
             score_tok = tok[:, self.modalities.index(m)]
             if m in evidence:
                 score_tok = score_tok + evidence[m]
+            if self.mask_evidence_proj is not None:
+                score_tok = score_tok + self.mask_evidence_proj[m](self.mask_evidence(masks[m]))
             scores[m] = self.score_head[m](score_tok).squeeze(-1)
         return DecoderOutput(masks=masks, iou=ious, object_score=scores, mask_tokens=mask_tok[:, sel])

@@ -82,6 +82,9 @@ class SAM4DConfig:
     # Our addition, off in the shipped model: the prompt fields' token-level sums enter the object
     # score (MaskDecoder.score_evidence; train --score-evidence).
     score_evidence: bool = False
+    # Our addition, off in the shipped model: the decoded mask's peak logit and soft area enter the
+    # object score (MaskDecoder.mask_evidence; train --score-from-mask).
+    score_from_mask: bool = False
     # How the image carry moves: "flow", or "still" (the ego-motion for an object whose LiDAR points
     # stand still, the flow for the others; mask_carry.warp_still, which says why "flow" stays).
     carry_warp: str = "flow"
@@ -257,7 +260,8 @@ class SAM4DLite(nn.Module):
         self.prompt_encoder = PromptEncoder(d_model=D, umpe=self.umpe, modalities=mods, use_fields=cfg.prompt_fields)
         self.mask_decoder = MaskDecoder(d_model=D, modalities=mods, num_multimask=cfg.num_multimask,
                                         depth=cfg.decoder_depth, num_heads=cfg.num_heads, mlp_dim=4 * D,
-                                        score_evidence=cfg.score_evidence and cfg.prompt_fields)
+                                        score_evidence=cfg.score_evidence and cfg.prompt_fields,
+                                        score_from_mask=cfg.score_from_mask)
         self.memory_encoder = MemoryEncoder(d_model=D, mem_dim=cfg.mem_dim, modalities=mods)
         self.object_pointer = ObjectPointer(d_model=D, modalities=mods)
         # Added to the memory of an object judged absent in a modality (SAM2's no_obj_embed_spatial).

@@ -921,6 +921,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="keep the decoder's per-pixel / per-point activations (faster, ~0.4 GB more in stage 2)")
     p.add_argument("--score-evidence", action="store_true",
                    help="a new model's object score reads the prompt fields' sums (MaskDecoder.score_evidence)")
+    p.add_argument("--score-from-mask", action="store_true",
+                   help="a new model's object score reads its own decoded mask's peak and area (MaskDecoder.mask_evidence)")
     p.add_argument("--export", action="store_true",
                    help="afterwards, ship OUT/last.pt into the package (sam4d_lite/checkpoints/) with its log and curves")
     for f in fields(TrainConfig):
@@ -940,7 +942,8 @@ def main(argv: list[str] | None = None) -> None:
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)
-    cfg = replace(cfg, score_evidence=a.score_evidence)  # a new model only: --init / --resume keep their own
+    # A new model only: --init / --resume keep their own.
+    cfg = replace(cfg, score_evidence=a.score_evidence, score_from_mask=a.score_from_mask)
     path, _ = train(tc, a.out, data=a.data, labels=labels, pseudo_dir=a.labels[1] if labels == "pseudo" else None,
                  resume=a.resume, device=a.device, model_config=cfg, rerun=not a.no_rerun, init=a.init)
     if _dist_info()[0] == 0:

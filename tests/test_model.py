@@ -185,6 +185,61 @@ def test_recomputed_mask_heads_give_the_same_gradients(seq):
         torch.testing.assert_close(grads[1][k], grads[0][k], rtol=1e-3, atol=1e-4, msg=lambda s, k=k: f"{k}: {s}")
 
 
+def test_the_object_score_reads_its_own_masks_peak_and_area(seq):
+    """MaskDecoder.mask_evidence (score_from_mask): per object, the peak logit over every
+    candidate and element (clamped to +-20, over 10) and the candidates' mean log(1 + summed
+    sigmoid) (over 5), checked against a plain loop. Its projection starts at zero (a model
+    trained without it is unchanged), enters only the score head's input, and the score's gradient
+    does not reach the masks' hypernetworks."""
+    from sam4d_lite.checkpoint import config_from_dict
+    from sam4d_lite.mask_decoder import MaskDecoder
+
+    g = torch.Generator().manual_seed(0)
+    logits = torch.randn(3, 2, 5, 7, generator=g) * 12
+    logits[2] = -30.0  # an empty mask, under the clamp
+    got = MaskDecoder.mask_evidence(logits)
+    for b in range(3):
+        peak = max(float(v) for v in logits[b].flatten())
+        areas = [sum(1 / (1 + np.exp(-float(v))) for v in logits[b, k].flatten()) for k in range(2)]
+        want = [min(max(peak, -20), 20) / 10, np.mean([np.log1p(a) for a in areas]) / 5]
+        np.testing.assert_allclose(got[b].numpy(), want, rtol=1e-5, atol=1e-6)
+    assert got[2, 0] == -2.0
+
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config(score_from_mask=True)).eval()
+    dec = model.mask_decoder
+    f0 = model.encode_frame(FrameInput.from_sequence(seq, 0))
+    inst = seq.frames[0].point_instance
+    ids, counts = np.unique(inst[inst > 0], return_counts=True)
+    gt = torch.from_numpy(inst == ids[counts.argmax()]).float()
+    prompts = [ObjectPrompt({"pts": ModalityPrompt(mask=gt)}), ObjectPrompt({"pts": ModalityPrompt(mask=0 * gt)})]
+    with torch.no_grad():
+        cond = model.condition(f0, [[], []])
+        for lin in dec.mask_evidence_proj.values():  # zero at init
+            assert not lin.weight.any() and not lin.bias.any()
+        seen = []
+        hook = dec.score_head["pts"].register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
+        plain = model.decode(f0, prompts, cond, multimask=True)
+        for lin in dec.mask_evidence_proj.values():
+            torch.nn.init.normal_(lin.weight)
+        out = model.decode(f0, prompts, cond, multimask=True)
+        hook.remove()
+        ev = MaskDecoder.mask_evidence(out.all_masks["pts"])
+        torch.testing.assert_close(seen[1], seen[0] + dec.mask_evidence_proj["pts"](ev))
+        torch.testing.assert_close(out.all_masks["pts"], plain.all_masks["pts"])
+        assert (out.object_score["pts"] - plain.object_score["pts"]).abs().min() > 1e-4
+    # Gradient stopped: the score's loss reaches the score head and the projection, not the
+    # hypernetworks that make the masks it reads.
+    model.zero_grad()
+    model.decode(f0, prompts, cond, multimask=True).object_score["pts"].sum().backward()
+    assert dec.mask_evidence_proj["pts"].weight.grad.abs().sum() > 0
+    assert all(p.grad is None or not p.grad.any() for p in dec.hyper.parameters())
+    # A checkpoint written before the switch existed (the shipped one) was trained without it.
+    cfg = model.config.to_dict()
+    del cfg["score_from_mask"]
+    assert SAM4DLite(config_from_dict(cfg)).mask_decoder.mask_evidence_proj is None
+
+
 def test_the_object_score_reads_the_prompt_fields_token_sums(seq):
     """MaskDecoder.score_evidence: the score token gets a projection of log(1 + the prompt fields
     summed over the stride-16 tokens), each token holding the mean of its points / cells. Checked

@@ -458,23 +458,26 @@ def test_one_cycle_is_table_a1s_schedule_and_survives_a_few_steps():
     assert lrs[1:] == sorted(lrs[1:], reverse=True)
 
 
-def test_score_evidence_flag_builds_a_new_model_with_it_and_a_second_stage_keeps_it(seq_dir, tmp_path):
-    """train --score-evidence: the run's model (and its checkpoint's config) has the evidence; an
-    --init stage from that checkpoint keeps it without the flag, as it keeps the rest of the config."""
+@pytest.mark.parametrize("flag, key, weights", [("--score-evidence", "score_evidence", "mask_decoder.evidence_proj."),
+                                                ("--score-from-mask", "score_from_mask", "mask_decoder.mask_evidence_proj.")])
+def test_a_score_flag_builds_a_new_model_with_it_and_a_second_stage_keeps_it(seq_dir, tmp_path, flag, key, weights):
+    """train --score-evidence / --score-from-mask: the run's model (and its checkpoint's config)
+    has it; an --init stage from that checkpoint keeps it without the flag, as it keeps the rest of
+    the config."""
     from sam4d_lite.checkpoint import load_checkpoint
 
     common = ["--tiny", "--image-size", "64", "--data", str(seq_dir), "--no-rerun", "--steps", "1",
               "--clip-len", "1", "--max-objects", "2", "--min-pixels", "4", "--min-points", "2"]
-    T.main(["--out", str(tmp_path / "s1"), "--score-evidence", *common])
+    T.main(["--out", str(tmp_path / "s1"), flag, *common])
     s1 = load_checkpoint(tmp_path / "s1" / "last.pt")
-    assert s1["config"]["score_evidence"] is True
-    assert any(k.startswith("mask_decoder.evidence_proj.") for k in s1["model"])
+    assert s1["config"][key] is True
+    assert any(k.startswith(weights) for k in s1["model"])
     T.main(["--out", str(tmp_path / "s2"), "--init", str(tmp_path / "s1" / "last.pt"), *common])
-    assert load_checkpoint(tmp_path / "s2" / "last.pt")["config"]["score_evidence"] is True
+    assert load_checkpoint(tmp_path / "s2" / "last.pt")["config"][key] is True
     T.main(["--out", str(tmp_path / "plain"), *common])
     plain = load_checkpoint(tmp_path / "plain" / "last.pt")
-    assert plain["config"]["score_evidence"] is False
-    assert not any("evidence_proj" in k for k in plain["model"])
+    assert plain["config"][key] is False
+    assert not any(k.startswith(weights) for k in plain["model"])
 
 
 def test_score_reading_tells_a_score_that_reads_the_mask_from_one_that_only_sees_it_given(seq_dir, tmp_path):
