@@ -497,7 +497,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
 
 
 @torch.no_grad()
-def score_reading(model: SAM4DLite, ds, rng: np.random.Generator, clips: int = 6, margin: float = 1.0) -> dict:
+def score_reading(model: SAM4DLite, ds, rng: np.random.Generator, clips: int = 6, margin: float = 0.3) -> dict:
     """Does the object score read what a mask prompt holds, or only that one is given? Our check,
     run at the end of a training run. On ``clips`` single frames of ``ds``, every object present
     in both modalities is prompted with its true masks in both, and again with modality m's mask
@@ -507,7 +507,14 @@ def score_reading(model: SAM4DLite, ds, rng: np.random.Generator, clips: int = 6
     Why: a model that does not read it keeps an emptied carry present and cannot tell a carried
     mask from its absence. Two of three from-scratch stage-1 runs of the recipe did not (their
     LiDAR scores for the two prompts agreed to two decimals), and after stage 2 they judged every
-    tracked LiDAR mask absent (dev semi mask LiDAR 0.0; docs/HISTORY.md, sessions 17-19)."""
+    tracked LiDAR mask absent (dev semi mask LiDAR 0.0; docs/HISTORY.md, sessions 17-19).
+
+    The margin: blind runs' two LiDAR means differed by 0.08 at most (0.00 in four stage-1 runs,
+    -0.03 in one, 0.08 in a blind stage 1's stage 2); runs that track the LiDAR differed by 0.58 at
+    least (two stage 2s, one with dev semi LiDAR 77.0). After stage 2 an object whose LiDAR mask is
+    emptied while its image mask holds it may rightly stay present: the model learned to pick a
+    modality up from the other. 0.3 lies between; sessions 19-21 used 1.0, which called that
+    stage 2 blind."""
     if len(model.modalities) < 2:
         return {}
     was = model.training
