@@ -240,7 +240,8 @@ class SimConfig:
     # training data what ``MaskDecoder.score_evidence`` hands the score head directly, and leaves
     # the decoder as it is: with score_evidence, two runs tracked the LiDAR 12-15 points worse.
     # Measured at 0.5: 1 of 4 stage-1 runs learned the LiDAR reading (sessions 19-20), as 1 of 3
-    # did without it, so the default stays 0; ``score_reading`` is the check that holds.
+    # did without it, so the default stays 0; ``score_reading`` is the check that holds. With
+    # ``SAM4DConfig.score_from_mask`` as well, 3 of 3 read (session 21).
     both_masks: float = 0.0
 
 
@@ -401,7 +402,9 @@ def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
       mask 66.2 / 63.2 against 72.6 / 78.3. Small objects' LiDAR masks go empty while they are
       scored present. With every point and ``--score-evidence`` too (70.7 / 66.1, session 19): the
       evidence path, not the subset, costs the LiDAR (``SimConfig.both_masks`` was tried against the
-      blind scores: 1 of 4 runs read; ``score_reading`` tells a blind run at its end)."""
+      blind scores: 1 of 4 runs read; ``score_reading`` tells a blind run at its end).
+    - With ``SAM4DConfig.score_from_mask`` (``MaskDecoder.mask_evidence``) a stage 1 at 0.5 read
+      the LiDAR mask (session 21: 3.04 true / 0.40 emptied, 19.2 min)."""
     if share >= 1.0 or feats.lidar is None:
         return feats, clip_frame
     n = feats.num_points
