@@ -241,7 +241,7 @@ class SimConfig:
     # the decoder as it is: with score_evidence, two runs tracked the LiDAR 12-15 points worse.
     # Measured at 0.5: 1 of 4 stage-1 runs learned the LiDAR reading (sessions 19-20), as 1 of 3
     # did without it, so the default stays 0; ``score_reading`` is the check that holds. With
-    # ``SAM4DConfig.score_from_mask`` as well, 3 of 3 read (session 21).
+    # ``SAM4DConfig.score_from_mask`` as well, 4 of 4 read (session 21).
     both_masks: float = 0.0
 
 
