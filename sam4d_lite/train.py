@@ -373,6 +373,24 @@ def jitter_carry(prompts: list[ObjectPrompt | None], rng: np.random.Generator, p
     return out
 
 
+def frozen_encoders(model: SAM4DLite) -> list[torch.nn.Parameter]:
+    """Hold the image and LiDAR encoders' weights (``TrainConfig.freeze_encoders``); returns them.
+
+    Our option, not the paper's (SAM4D trains every part in every stage). A second stage learns to
+    track: the memory, MCMA, the prompt encoder and the decoder. With the encoders' weights out of
+    the graph, autograd records nothing inside them (their inputs need no gradient), so the
+    backward pass skips them and their activations are not kept. UMPE's depth head, which reads the
+    image features, still trains. The optimizer keeps them but never moves them: a parameter whose
+    gradient stays None is skipped by AdamW, weight decay included."""
+    frozen = []
+    for name in ("image_encoder", "lidar_encoder"):
+        enc = getattr(model, name, None)
+        if enc is not None:
+            enc.requires_grad_(False)
+            frozen.extend(enc.parameters())
+    return frozen
+
+
 def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
     """The frame as if its scan held only a random ``share`` of its points, after the LiDAR encoder
     saw all of them: ``(feats, clip_frame)`` with the per-point features, points, LiDAR truth and
@@ -581,6 +599,9 @@ class TrainConfig:
     # The share of each scan's points decoded and supervised in a step (run_clip, decode_subset);
     # 0.5 halves a stage-1 step but trained object scores blind to the carried masks (its docstring).
     decode_points: float = 1.0
+    # The encoders' weights held as they are (a second stage's option): no gradient reaches them, so
+    # the backward pass skips them and keeps none of their activations (``frozen_encoders``).
+    freeze_encoders: bool = False
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
 
@@ -714,6 +735,12 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     if world > 1:  # every rank starts from rank 0's weights
         for p in model.parameters():
             dist.broadcast(p.data, src=0)
+    if tc.freeze_encoders:
+        frozen = frozen_encoders(model)
+        if rank == 0:
+            print(f"--freeze-encoders: {sum(p.numel() for p in frozen)} of {sum(p.numel() for p in model.parameters())} "
+                  "weights held" + ("" if init_state is not None or state is not None else
+                                    "; warning: without --init they stay at their random initial values"))
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = one_cycle(opt, tc)
     start, train_seconds = 0, 0.0
@@ -759,6 +786,8 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         loss.backward()
         if world > 1:
             for p in model.parameters():
+                if not p.requires_grad:  # frozen: a zero gradient would still move it (AdamW's decay)
+                    continue
                 if p.grad is None:
                     p.grad = torch.zeros_like(p)
                 dist.all_reduce(p.grad)
@@ -929,6 +958,8 @@ def main(argv: list[str] | None = None) -> None:
                    help="activation checkpointing of the encoders (peak memory down, time per step up)")
     p.add_argument("--no-recompute-heads", dest="recompute_heads", action="store_false",
                    help="keep the decoder's per-pixel / per-point activations (faster, ~0.4 GB more in stage 2)")
+    p.add_argument("--freeze-encoders", action="store_true",
+                   help="hold the image and LiDAR encoders' weights (a second stage: faster steps, less memory)")
     p.add_argument("--score-evidence", action="store_true",
                    help="a new model's object score reads the prompt fields' sums (MaskDecoder.score_evidence)")
     p.add_argument("--score-from-mask", action="store_true",
@@ -946,7 +977,7 @@ def main(argv: list[str] | None = None) -> None:
     tc = TrainConfig(**{f.name: getattr(a, f.name) for f in fields(TrainConfig)
                         if f.type in ("int", "float", int, float) and f.name != "image_size"},
                      variant=a.variant, image_size=a.image_size, split=a.split, recompute_encoders=a.recompute_encoders,
-                     recompute_heads=a.recompute_heads,
+                     recompute_heads=a.recompute_heads, freeze_encoders=a.freeze_encoders,
                      sim=SimConfig(carry_drop=a.carry_drop, both_masks=a.both_masks, carry_none=a.carry_none, carry_jitter=a.carry_jitter,
                                    jitter_shift=a.jitter_shift, jitter_scale=a.jitter_scale))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)

@@ -34,14 +34,16 @@ def test_train_step_forecasts_the_recipe_from_its_step_times(capsys):
     spec = importlib.util.spec_from_file_location("train_step", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
-    res = mod.main(["--steps", "1", "--sequences", "1", "--decode-points", "0.5", "--no-recompute-heads"])
-    for name, stage in mod.STAGES.items():
+    res = mod.main(["--steps", "1", "--sequences", "1", "--decode-points", "0.5", "--no-recompute-heads",
+                    "--freeze-encoders", "--stage-steps", "300", "220"])
+    for name, steps in zip(mod.STAGES, (300, 220)):
         r = res[name]
-        assert r["sec_per_step"] > 0 and r["recipe_steps"] == stage["steps"]
+        assert r["sec_per_step"] > 0 and r["recipe_steps"] == steps
+        assert r["freeze_encoders"] == (name == "stage2"), "only the second stage holds its encoders"
         # Both figures are rounded (seconds to 3 places, minutes to 1), so they agree within
         # half a unit of each rounding: 0.05 min plus 0.0005 s times the steps.
-        slack = 0.05 + 0.0005 * stage["steps"] / 60 + 1e-9
-        assert abs(r["stage_minutes"] - r["sec_per_step"] * stage["steps"] / 60) <= slack
+        slack = 0.05 + 0.0005 * steps / 60 + 1e-9
+        assert abs(r["stage_minutes"] - r["sec_per_step"] * steps / 60) <= slack
     assert abs(res["recipe_minutes"] - res["stage1"]["stage_minutes"] - res["stage2"]["stage_minutes"]) <= 0.01
     assert res["peak_rss_mb"] > 0 and '"recipe_minutes"' in capsys.readouterr().out
 

@@ -345,6 +345,45 @@ def test_recomputed_encoders_give_the_same_loss_and_gradients(seq_dir):
         torch.testing.assert_close(g1[n], g0[n], atol=1e-5, rtol=1e-4, msg=n)
 
 
+def test_frozen_encoders_get_no_gradient_and_leave_the_others_unchanged(seq_dir):
+    """Freezing cuts the encoders out of the backward pass, and only them: every other weight
+    gets the gradient it gets with nothing frozen."""
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64))
+    clip = ClipDataset([seq_dir], clip_len=2, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
+    grads = []
+    for freeze in (False, True):
+        if freeze:
+            frozen = T.frozen_encoders(model)
+        model.zero_grad(set_to_none=True)
+        loss, _ = T.run_clip(model, clip, np.random.default_rng(1), T.SimConfig(), T.LossWeights())
+        loss.backward()
+        grads.append((float(loss.detach()), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
+    (l0, g0), (l1, g1) = grads
+    enc = {n for n, _ in model.named_parameters() if n.startswith(("image_encoder.", "lidar_encoder."))}
+    assert len(frozen) == len(enc) > 0
+    assert l0 == pytest.approx(l1, rel=1e-6)
+    assert enc <= set(g0) and not enc & set(g1), "the encoders had gradients before freezing and have none after"
+    assert set(g1) == set(g0) - enc and g1
+    for n in g1:
+        torch.testing.assert_close(g1[n], g0[n], atol=1e-6, rtol=1e-5, msg=n)
+
+
+def test_a_stage_with_frozen_encoders_keeps_their_weights(seq_dir, tmp_path):
+    """train --freeze-encoders from an --init checkpoint: the encoders end as they began (AdamW's
+    weight decay included), the rest of the model trains."""
+    from sam4d_lite.checkpoint import load_checkpoint
+
+    common = ["--tiny", "--image-size", "64", "--data", str(seq_dir), "--no-rerun", "--steps", "2",
+              "--clip-len", "2", "--max-objects", "2", "--min-pixels", "4", "--min-points", "2"]
+    T.main(["--out", str(tmp_path / "s1"), *common])
+    T.main(["--out", str(tmp_path / "s2"), "--init", str(tmp_path / "s1" / "last.pt"), "--freeze-encoders", *common])
+    a, b = load_checkpoint(tmp_path / "s1" / "last.pt"), load_checkpoint(tmp_path / "s2" / "last.pt")
+    assert b["train_config"]["freeze_encoders"] is True
+    moved = {k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
+    assert moved and not any(k.startswith(("image_encoder.", "lidar_encoder.")) for k in moved), sorted(moved)[:5]
+
+
 def test_decode_subset_cuts_every_per_point_tensor_to_the_same_points(seq_dir):
     torch.manual_seed(0)
     model = SAM4DLite(T.tiny_config(image_size=64)).eval()
