@@ -113,10 +113,10 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def _ddp_worker(rank, world, port, seq_dir, out):
+def _ddp_worker(rank, world, port, seq_dir, out, freeze=False):
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    _, model = T.train(tiny_train_config(steps=2), Path(out), data=str(seq_dir),
+    _, model = T.train(tiny_train_config(steps=2, freeze_encoders=freeze), Path(out), data=str(seq_dir),
                        model_config=T.tiny_config(image_size=64), rerun=False, progress=False)
     torch.save(model.state_dict(), Path(out) / f"rank{rank}.pt")
     import torch.distributed as dist
@@ -124,18 +124,26 @@ def _ddp_worker(rank, world, port, seq_dir, out):
     dist.destroy_process_group()
 
 
-def test_ddp_two_gloo_ranks_hold_the_same_weights(seq_dir, tmp_path):
+@pytest.mark.parametrize("freeze", [False, True], ids=["all", "frozen-encoders"])
+def test_ddp_two_gloo_ranks_hold_the_same_weights(seq_dir, tmp_path, freeze):
+    """Both ranks end equal; with --freeze-encoders the encoders end exactly as they were built,
+    though every rank's gradients are averaged (a zero gradient would move them by weight decay)."""
     import torch.multiprocessing as mp
 
-    mp.start_processes(_ddp_worker, args=(2, _free_port(), str(seq_dir), str(tmp_path)), nprocs=2,
+    mp.start_processes(_ddp_worker, args=(2, _free_port(), str(seq_dir), str(tmp_path), freeze), nprocs=2,
                        start_method="spawn")
     a = torch.load(tmp_path / "rank0.pt")
     b = torch.load(tmp_path / "rank1.pt")
+    torch.manual_seed(tiny_train_config().seed)  # train() builds its model right after seeding so
     init = SAM4DLite(T.tiny_config(image_size=64)).state_dict()
     moved = False
     for k in a:
         torch.testing.assert_close(a[k], b[k], msg=f"{k} differs between ranks")
-        moved |= not torch.allclose(a[k], init[k])
+        encoder = k.startswith(("image_encoder.", "lidar_encoder."))
+        if freeze and encoder:
+            assert torch.equal(a[k], init[k]), f"{k} moved though frozen"
+        else:
+            moved |= not torch.allclose(a[k], init[k])
     assert moved, "the weights were trained"
 
 
