@@ -381,7 +381,11 @@ def frozen_encoders(model: SAM4DLite) -> list[torch.nn.Parameter]:
     the graph, autograd records nothing inside them (their inputs need no gradient), so the
     backward pass skips them and their activations are not kept. UMPE's depth head, which reads the
     image features, still trains. The optimizer keeps them but never moves them: a parameter whose
-    gradient stays None is skipped by AdamW, weight decay included."""
+    gradient stays None is skipped by AdamW, weight decay included.
+
+    Measured on the lite recipe's stage 2 (session 22): a step 0.85x the time (interleaved on the
+    same clips), peak memory 3.5 -> 3.0 GB; in three pairs of runs from the same stage 1, dev semi
+    mask 1.1-1.8 image points lower, the LiDAR +5.1, -7.7 and 0.0 (single runs)."""
     frozen = []
     for name in ("image_encoder", "lidar_encoder"):
         enc = getattr(model, name, None)
