@@ -243,6 +243,17 @@ class SimConfig:
     # did without it, so the default stays 0; ``score_reading`` is the check that holds. With
     # ``SAM4DConfig.score_from_mask`` as well, 4 of 4 read (session 21).
     both_masks: float = 0.0
+    # Our addition (``run_clip``): a clip's first k tracked frames, k drawn from 0..burn_in per clip,
+    # are decoded without gradient and without loss, ahead of the clip's supervised frames (the data
+    # set reads ``clip_len + burn_in`` frames). Why: at inference a tracked frame's carry has been
+    # through up to 19 frames of the model's own decoding, in training through 3 at most, and
+    # retrains track camera-first objects as well as the shipped weights for 3 frames after the
+    # prompt, then fade (dev image IoU 1 / 3 / 16 frames on: 70 / 59 / 48, shipped 71 / 63 / 61;
+    # docs/HISTORY.md, session 20). Scheduled sampling's remedy (Bengio et al., NeurIPS 2015): train
+    # on the carries the model itself makes after k frames. A frame without gradient costs its
+    # forward pass only and keeps no activations; 8-frame clips with gradient cost twice a 4-frame
+    # step and, at the same cost, did not help (session 20).
+    burn_in: int = 0
 
 
 CATEGORY_MODALITIES = {"both": ("img", "pts"), "img": ("img",), "pts": ("pts",)}
@@ -443,14 +454,20 @@ def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
 
 
 def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w: LossWeights,
-             recompute_encoders: bool = False, decode_points: float = 1.0) -> tuple[torch.Tensor, dict]:
+             recompute_encoders: bool = False, decode_points: float = 1.0,
+             burn_in: int = 0) -> tuple[torch.Tensor, dict]:
     """Track one clip with simulated prompts; returns the mean loss over frames and log values.
     ``recompute_encoders``: activation checkpointing of the encoders (``SAM4DLite.encode_frame``).
-    ``decode_points``: the share of each scan's points decoded and supervised (``decode_subset``)."""
+    ``decode_points``: the share of each scan's points decoded and supervised (``decode_subset``).
+    ``burn_in``: tracked frames 1..burn_in are decoded without gradient or loss (``SimConfig.burn_in``);
+    the second prompt, when drawn, falls on a supervised frame after them."""
     cfg = model.config
     O, T = len(clip.obj_ids), len(clip.frames)
+    if burn_in < 0 or (burn_in and burn_in > T - 2):
+        raise ValueError(f"run_clip: `burn_in` must be >= 0 and leave the prompted frame and one supervised "
+                         f"tracked frame of the clip's {T}, got {burn_in!r}")
     banks = [MemoryBank(max_unprompted=cfg.max_unprompted, max_prompted=cfg.max_prompted) for _ in range(O)]
-    second = int(rng.integers(1, T)) if (T > 1 and rng.random() < sim.second_prompt_prob) else -1
+    second = int(rng.integers(1 + burn_in, T)) if (T > 1 and rng.random() < sim.second_prompt_prob) else -1
     total, logs, n = 0.0, {}, 0
 
     def add(loss, parts):
@@ -463,6 +480,17 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
     prev = None  # (features, mask logits, object scores) of the previous frame, for the mask carry
 
     for t, cf in enumerate(clip.frames):
+        if 1 <= t <= burn_in:
+            with torch.no_grad():
+                feats, cf = decode_subset(model.encode_frame(cf.input), cf, decode_points, rng)
+                carried = drop_carry(model.carry_prompts(*prev, feats), rng, sim.carry_drop, sim.carry_none)
+                carried = jitter_carry(carried, rng, sim.carry_jitter, sim.jitter_shift, sim.jitter_scale)
+                out = model.track_step(feats, carried, [b.select(t) for b in banks])
+                entries = model.encode_memory(feats, out, is_prompted=False)
+            prev = (feats, out.masks, out.object_score)
+            for b, e in zip(banks, entries):
+                b.add(e)
+            continue
         feats = model.encode_frame(cf.input, recompute=recompute_encoders)
         if w.depth and "img" in model.modalities:
             d = depth_loss(model, feats, cf.input)
@@ -517,7 +545,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
         prev = (feats, out.masks, out.object_score)
         for b, e in zip(banks, entries):
             b.add(e)
-    logs = {k: v / (n if not k.startswith("depth") else T) for k, v in logs.items()}
+    logs = {k: v / (n if not k.startswith("depth") else T - burn_in) for k, v in logs.items()}
     return total / n, logs
 
 
@@ -626,6 +654,8 @@ class TrainConfig:
             "sim.carry_jitter": (0 <= self.sim.carry_jitter <= 1, "in [0, 1]"),
             "sim.jitter_shift": (0 <= self.sim.jitter_shift <= 1, "in [0, 1]"),
             "sim.jitter_scale": (0 <= self.sim.jitter_scale < 1, "in [0, 1)"),
+            "sim.burn_in": (self.sim.burn_in == 0 or (self.sim.burn_in > 0 and self.clip_len >= 2),
+                            ">= 0, and 0 with clip_len 1 (single frames track nothing)"),
         }
         for name, (ok, want) in checks.items():
             if not ok:
@@ -756,7 +786,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         start = int(state["step"])
         train_seconds = float(state.get("train_seconds", 0.0))
     seqs = prepare_sequences(pseudo_dir if labels == "pseudo" else data, out_dir.parent / "data_cache", tc, labels)
-    ds = ClipDataset(seqs, clip_len=tc.clip_len, max_objects=tc.max_objects, image_size=model.config.image_size,
+    ds = ClipDataset(seqs, clip_len=tc.clip_len + tc.sim.burn_in, max_objects=tc.max_objects, image_size=model.config.image_size,
                      labels=labels, seed=tc.seed, min_pixels=tc.min_pixels, min_points=tc.min_points,
                      visible_pixels=tc.visible_pixels, visible_points=tc.visible_points)
     csv_path = out_dir / "train_log.csv"
@@ -784,8 +814,10 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
             break
         rng = np.random.default_rng((tc.seed, step, rank))
         clip = ds.sample(rng)
-        clip.frames = clip.frames[: curriculum_length(step, tc)]
-        loss, logs = run_clip(model, clip, rng, tc.sim, tc.weights, tc.recompute_encoders, tc.decode_points)
+        burn = int(rng.integers(0, tc.sim.burn_in + 1)) if tc.sim.burn_in else 0  # no draw without it: same steps
+        clip.frames = clip.frames[: burn + curriculum_length(step, tc)]
+        loss, logs = run_clip(model, clip, rng, tc.sim, tc.weights, tc.recompute_encoders, tc.decode_points,
+                              burn_in=burn)
         opt.zero_grad(set_to_none=True)  # an unused parameter is skipped, the same way after a resume
         loss.backward()
         if world > 1:
@@ -958,6 +990,9 @@ def main(argv: list[str] | None = None) -> None:
                    help="largest carry shift, a fraction of the mask's extent")
     p.add_argument("--jitter-scale", type=float, default=SimConfig.jitter_scale,
                    help="carry scales drawn in [1 - s, 1 + s]")
+    p.add_argument("--burn-in", type=int, default=SimConfig.burn_in,
+                   help="tracked frames, up to this many per clip (drawn 0..K), decoded without gradient before "
+                        "the supervised ones: the carry as the model's own tracking leaves it (SimConfig.burn_in)")
     p.add_argument("--recompute-encoders", action="store_true",
                    help="activation checkpointing of the encoders (peak memory down, time per step up)")
     p.add_argument("--no-recompute-heads", dest="recompute_heads", action="store_false",
@@ -983,7 +1018,7 @@ def main(argv: list[str] | None = None) -> None:
                      variant=a.variant, image_size=a.image_size, split=a.split, recompute_encoders=a.recompute_encoders,
                      recompute_heads=a.recompute_heads, freeze_encoders=a.freeze_encoders,
                      sim=SimConfig(carry_drop=a.carry_drop, both_masks=a.both_masks, carry_none=a.carry_none, carry_jitter=a.carry_jitter,
-                                   jitter_shift=a.jitter_shift, jitter_scale=a.jitter_scale))
+                                   jitter_shift=a.jitter_shift, jitter_scale=a.jitter_scale, burn_in=a.burn_in))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)

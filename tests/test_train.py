@@ -435,6 +435,75 @@ def test_a_clip_decoded_on_a_share_of_its_points_trains(seq_dir):
                if n.startswith("mask_decoder.upscale.pts"))
 
 
+def _record_burn_in(model, monkeypatch):
+    """Wraps the model's tracking calls and the loss: what each frame did, in order."""
+    calls = {"track": [], "carry": [], "memory": [], "loss": 0}
+    track, carry, memory, loss = model.track_step, model.carry_prompts, model.encode_memory, T.step_loss
+    model.track_step = lambda feats, *a, **k: calls["track"].append((feats.frame_idx, torch.is_grad_enabled())) \
+        or track(feats, *a, **k)
+    model.carry_prompts = lambda prev, m, s, feats: calls["carry"].append((prev.frame_idx, feats.frame_idx)) \
+        or carry(prev, m, s, feats)
+    model.encode_memory = lambda feats, *a, **k: calls["memory"].append(feats.frame_idx) or memory(feats, *a, **k)
+
+    def counted(*a, **k):
+        calls["loss"] += 1
+        return loss(*a, **k)
+
+    monkeypatch.setattr(T, "step_loss", counted)
+    return calls
+
+
+def test_burn_in_frames_track_without_gradient_or_loss(seq_dir, monkeypatch):
+    """Frames 1..k are tracked (carried, remembered) with autograd off and no loss; the supervised
+    frames after them get their carry from the last of them."""
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64))
+    clip = ClipDataset([seq_dir], clip_len=5, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
+    f = [cf.input.frame_idx for cf in clip.frames]
+    calls = _record_burn_in(model, monkeypatch)
+    sim = T.SimConfig(second_prompt_prob=0.0, correct_prob=0.0)
+    loss, logs = T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights(), burn_in=2)
+    assert calls["track"] == [(f[0], True), (f[1], False), (f[2], False), (f[3], True), (f[4], True)]
+    assert calls["carry"] == list(zip(f[:-1], f[1:])), "every tracked frame is carried from the one before"
+    assert calls["memory"] == f[:4] and calls["loss"] == 3
+    loss.backward()
+    assert torch.isfinite(loss) and np.isfinite(logs["depth"])
+    calls = _record_burn_in(model, monkeypatch)
+    T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
+    assert calls["track"] == [(i, True) for i in f] and calls["loss"] == 5, "without it every frame is supervised"
+    with pytest.raises(ValueError, match="burn_in"):
+        T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights(), burn_in=4)
+
+
+def test_the_second_prompt_falls_after_the_burn_in(seq_dir, monkeypatch):
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64))
+    clip = ClipDataset([seq_dir], clip_len=5, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
+    f = [cf.input.frame_idx for cf in clip.frames]
+    sim = T.SimConfig(first_prompt_probs=(1.0, 0.0, 0.0), second_prompt_prob=1.0, correct_prob=0.0)
+    seen = set()
+    with torch.no_grad():
+        for seed in range(6):
+            calls = _record_burn_in(model, monkeypatch)
+            T.run_clip(model, clip, np.random.default_rng(seed), sim, T.LossWeights(), burn_in=2)
+            frames = [i for i, _ in calls["track"]]
+            twice = [i for i in set(frames) if frames.count(i) == 2]
+            assert len(twice) == 1 and twice[0] in f[3:], calls["track"]
+            seen.add(twice[0])
+    assert seen == set(f[3:]), "either supervised tracked frame can take it"
+
+
+def test_train_with_burn_in_reads_the_extra_frames(seq_dir, tmp_path):
+    from sam4d_lite.checkpoint import load_checkpoint
+
+    # clip_len 3 + burn_in 2 is the sequence's 5 frames
+    T.main(["--out", str(tmp_path / "b"), "--tiny", "--image-size", "64", "--data", str(seq_dir), "--no-rerun",
+            "--steps", "3", "--clip-len", "3", "--burn-in", "2", "--max-objects", "2", "--min-pixels", "4",
+            "--min-points", "2"])
+    ck = load_checkpoint(tmp_path / "b" / "last.pt")
+    assert ck["step"] == 3 and ck["train_config"]["sim"]["burn_in"] == 2
+
+
 _HEAP_PROBE = """
 import ctypes, sys
 from sam4d_lite.train import cap_heap_growth
@@ -473,6 +542,10 @@ def test_train_config_names_a_bad_value(field, value):
         T.TrainConfig(sim=T.SimConfig(carry_none=1.5))
     with pytest.raises(ValueError, match=r"TrainConfig.sim.jitter_scale \(--jitter-scale\)"):
         T.TrainConfig(sim=T.SimConfig(jitter_scale=1.0))
+    with pytest.raises(ValueError, match=r"TrainConfig.sim.burn_in \(--burn-in\)"):
+        T.TrainConfig(clip_len=1, sim=T.SimConfig(burn_in=2))
+    with pytest.raises(ValueError, match=r"TrainConfig.sim.burn_in \(--burn-in\)"):
+        T.TrainConfig(sim=T.SimConfig(burn_in=-1))
 
 
 def _lrs(tc):
