@@ -252,7 +252,11 @@ class SimConfig:
     # docs/HISTORY.md, session 20). Scheduled sampling's remedy (Bengio et al., NeurIPS 2015): train
     # on the carries the model itself makes after k frames. A frame without gradient costs its
     # forward pass only and keeps no activations; 8-frame clips with gradient cost twice a 4-frame
-    # step and, at the same cost, did not help (session 20).
+    # step and, at the same cost, did not help (session 20). Measured (session 23, one pair of stage-2
+    # runs from one stage 1, the recipe at ``--decode-points 0.5``): 6 made a stage 2 1.45x as long
+    # (17.9 against 12.4 min) and lost the image on both splits, dev semi mask 68.2 / 64.8 -> 66.2 /
+    # 64.9, test 77.5 / 73.0 -> 74.6 / 77.8 (image click -> LiDAR 59.8 -> 62.2, LiDAR click -> image
+    # 70.5 -> 71.0): supervising drifted carries did not stop the fade, so the default stays 0.
     burn_in: int = 0
 
 
