@@ -32,6 +32,7 @@ same clips and prompts as an uninterrupted one.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import csv
 import os
 import sys
@@ -467,7 +468,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
     the second prompt, when drawn, falls on a supervised frame after them."""
     cfg = model.config
     O, T = len(clip.obj_ids), len(clip.frames)
-    if burn_in < 0 or (burn_in and burn_in > T - 2):
+    if not 0 <= burn_in <= max(T - 2, 0):
         raise ValueError(f"run_clip: `burn_in` must be >= 0 and leave the prompted frame and one supervised "
                          f"tracked frame of the clip's {T}, got {burn_in!r}")
     banks = [MemoryBank(max_unprompted=cfg.max_unprompted, max_prompted=cfg.max_prompted) for _ in range(O)]
@@ -484,71 +485,60 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
     prev = None  # (features, mask logits, object scores) of the previous frame, for the mask carry
 
     for t, cf in enumerate(clip.frames):
-        if 1 <= t <= burn_in:
-            with torch.no_grad():
-                feats, cf = decode_subset(model.encode_frame(cf.input), cf, decode_points, rng)
-                carried = drop_carry(model.carry_prompts(*prev, feats), rng, sim.carry_drop, sim.carry_none)
-                carried = jitter_carry(carried, rng, sim.carry_jitter, sim.jitter_shift, sim.jitter_scale)
-                out = model.track_step(feats, carried, [b.select(t) for b in banks])
-                entries = model.encode_memory(feats, out, is_prompted=False)
+        burn = 1 <= t <= burn_in  # tracked without gradient or loss (SimConfig.burn_in)
+        with torch.no_grad() if burn else contextlib.nullcontext():
+            feats = model.encode_frame(cf.input, recompute=recompute_encoders)
+            if w.depth and "img" in model.modalities and not burn:
+                d = depth_loss(model, feats, cf.input)
+                total = total + w.depth * d
+                logs["depth"] = logs.get("depth", 0.0) + float(d.detach())
+            feats, cf = decode_subset(feats, cf, decode_points, rng)
+            memories = [b.select(t) for b in banks]
+            if t == 0:
+                prompts = [first_prompt(cf, o, rng, sim, model.modalities, cfg.image_size, clip.categories[o])
+                           for o in range(O)]
+                single = all(sum(len(p.points) for p in pr.by_modality.values() if p.points is not None) == 1 and
+                             all(p.box is None and p.mask is None for p in pr.by_modality.values()) for pr in prompts)
+                out = model.track_step(feats, prompts, memories, multimask=single)
+                add(*step_loss(model, out, cf, feats, w))
+                if rng.random() < sim.correct_prob:
+                    prompts = [corrective_prompt(model, out, cf, o, prompts[o], rng) for o in range(O)]
+                    out = model.track_step(feats, prompts, memories)
+                    add(*step_loss(model, out, cf, feats, w))
+                if T == 1:  # nothing reads a single frame's memory or carry
+                    continue
+                # A mask prompt is the frame's output and its memory, as SAM2 keeps it.
+                override, scores = {}, dict(out.object_score)
+                for m in model.modalities:
+                    rows = [pr.by_modality.get(m) for pr in prompts]
+                    given = [r is not None and r.mask is not None and r.points is None for r in rows]
+                    if any(given):
+                        override[m] = torch.stack([mask_to_logits(m, r.mask, feats) if g else out.masks[m][o]
+                                                   for o, (r, g) in enumerate(zip(rows, given))])
+                        # a given mask is the truth: present where it holds the object, absent where empty
+                        holds = torch.tensor([g and bool(r.mask.any()) for r, g in zip(rows, given)])
+                        scores[m] = scores[m].masked_fill(torch.tensor(given), -10.0).masked_fill(holds, 10.0)
+                entries = model.encode_memory(feats, out, is_prompted=True, masks=override or None)
+                masks = {**out.masks, **override}
+                prev = (feats, masks, scores)
+                for b, e in zip(banks, entries):
+                    b.add(e)
+                continue
+            carried = drop_carry(model.carry_prompts(*prev, feats), rng, sim.carry_drop, sim.carry_none)
+            carried = jitter_carry(carried, rng, sim.carry_jitter, sim.jitter_shift, sim.jitter_scale)
+            out = model.track_step(feats, carried, memories)
+            if not burn:
+                add(*step_loss(model, out, cf, feats, w))
+            if t == second:
+                prompts = [corrective_prompt(model, out, cf, o, None, rng) for o in range(O)]
+                out = model.track_step(feats, prompts, memories)
+                add(*step_loss(model, out, cf, feats, w))
+            if t == T - 1:  # the clip's last memory would never be read
+                break
+            entries = model.encode_memory(feats, out, is_prompted=t == second)
             prev = (feats, out.masks, out.object_score)
             for b, e in zip(banks, entries):
                 b.add(e)
-            continue
-        feats = model.encode_frame(cf.input, recompute=recompute_encoders)
-        if w.depth and "img" in model.modalities:
-            d = depth_loss(model, feats, cf.input)
-            total = total + w.depth * d
-            logs["depth"] = logs.get("depth", 0.0) + float(d.detach())
-        feats, cf = decode_subset(feats, cf, decode_points, rng)
-        memories = [b.select(t) for b in banks]
-        if t == 0:
-            prompts = [first_prompt(cf, o, rng, sim, model.modalities, cfg.image_size, clip.categories[o])
-                       for o in range(O)]
-            single = all(sum(len(p.points) for p in pr.by_modality.values() if p.points is not None) == 1 and
-                         all(p.box is None and p.mask is None for p in pr.by_modality.values()) for pr in prompts)
-            out = model.track_step(feats, prompts, memories, multimask=single)
-            add(*step_loss(model, out, cf, feats, w))
-            if rng.random() < sim.correct_prob:
-                prompts = [corrective_prompt(model, out, cf, o, prompts[o], rng) for o in range(O)]
-                out = model.track_step(feats, prompts, memories)
-                add(*step_loss(model, out, cf, feats, w))
-            if T == 1:  # nothing reads a single frame's memory or carry
-                continue
-            # A mask prompt is the frame's output and its memory, as SAM2 keeps it.
-            override, scores = {}, dict(out.object_score)
-            for m in model.modalities:
-                rows = [pr.by_modality.get(m) for pr in prompts]
-                given = [r is not None and r.mask is not None and r.points is None for r in rows]
-                if any(given):
-                    override[m] = torch.stack([mask_to_logits(m, r.mask, feats) if g else out.masks[m][o]
-                                               for o, (r, g) in enumerate(zip(rows, given))])
-                    # a given mask is the truth: present where it holds the object, absent where empty
-                    holds = torch.tensor([g and bool(r.mask.any()) for r, g in zip(rows, given)])
-                    scores[m] = scores[m].masked_fill(torch.tensor(given), -10.0).masked_fill(holds, 10.0)
-            entries = model.encode_memory(feats, out, is_prompted=True, masks=override or None)
-            masks = {**out.masks, **override}
-            prev = (feats, masks, scores)
-            for b, e in zip(banks, entries):
-                b.add(e)
-            continue
-        carried = drop_carry(model.carry_prompts(*prev, feats), rng, sim.carry_drop, sim.carry_none)
-        carried = jitter_carry(carried, rng, sim.carry_jitter, sim.jitter_shift, sim.jitter_scale)
-        if t == second:
-            out = model.track_step(feats, carried, memories)
-            add(*step_loss(model, out, cf, feats, w))
-            prompts = [corrective_prompt(model, out, cf, o, None, rng) for o in range(O)]
-            out = model.track_step(feats, prompts, memories)
-            add(*step_loss(model, out, cf, feats, w))
-        else:
-            out = model.track_step(feats, carried, memories)
-            add(*step_loss(model, out, cf, feats, w))
-        if t == T - 1:  # the clip's last memory would never be read
-            break
-        entries = model.encode_memory(feats, out, is_prompted=t == second)
-        prev = (feats, out.masks, out.object_score)
-        for b, e in zip(banks, entries):
-            b.add(e)
     logs = {k: v / (n if not k.startswith("depth") else T - burn_in) for k, v in logs.items()}
     return total / n, logs
 
@@ -658,7 +648,7 @@ class TrainConfig:
             "sim.carry_jitter": (0 <= self.sim.carry_jitter <= 1, "in [0, 1]"),
             "sim.jitter_shift": (0 <= self.sim.jitter_shift <= 1, "in [0, 1]"),
             "sim.jitter_scale": (0 <= self.sim.jitter_scale < 1, "in [0, 1)"),
-            "sim.burn_in": (self.sim.burn_in == 0 or (self.sim.burn_in > 0 and self.clip_len >= 2),
+            "sim.burn_in": (self.sim.burn_in >= 0 and (self.sim.burn_in == 0 or self.clip_len >= 2),
                             ">= 0, and 0 with clip_len 1 (single frames track nothing)"),
         }
         for name, (ok, want) in checks.items():
