@@ -397,14 +397,16 @@ class SAM4DLite(nn.Module):
         ]
 
     def carry_prompts(self, prev: FrameFeatures, prev_masks: dict[str, torch.Tensor],
-                      prev_scores: dict[str, torch.Tensor], frame: FrameFeatures) -> list[ObjectPrompt | None]:
+                      prev_scores: dict[str, torch.Tensor], frame: FrameFeatures,
+                      use_flow: bool = True) -> list[ObjectPrompt | None]:
         """Prompts of B tracked objects on ``frame`` from their masks on the previous tracked frame
-        (``mask_carry.py``); a list of None when the config has ``carry_masks`` off."""
+        (``mask_carry.py``); a list of None when the config has ``carry_masks`` off. ``use_flow=False``
+        leaves the image masks where they were (training's ``SimConfig.carry_unwarped``)."""
         B = next(iter(prev_masks.values())).shape[0]
         if not self.config.carry_masks:
             return [None] * B
         flow = None
-        if prev.gray is not None and frame.gray is not None:  # one flow per pair of frames, for every object
+        if use_flow and prev.gray is not None and frame.gray is not None:  # one flow per pair of frames, for every object
             flow = frame.cache(("flow", prev.frame_idx), lambda: mask_carry.image_flow(prev.gray, frame.gray))
         return mask_carry.carry_prompts({m: prev_masks[m] for m in self.modalities}, prev_scores, prev.points,
                                         prev.lidar_to_world, frame.points, frame.lidar_to_world,

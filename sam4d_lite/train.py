@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import copy
 import csv
 import os
 import sys
@@ -259,6 +260,16 @@ class SimConfig:
     # 64.9, test 77.5 / 73.0 -> 74.6 / 77.8 (image click -> LiDAR 59.8 -> 62.2, LiDAR click -> image
     # 70.5 -> 71.0): supervising drifted carries did not stop the fade, so the default stays 0.
     burn_in: int = 0
+    # Our addition (``run_clip``): with this probability a clip's carried image masks are not moved
+    # by the optical flow (they stay where the previous frame had them; the LiDAR carry still moves
+    # by the ego-motion). Why: the shipped weights (session 5) were trained on a carry moved by a
+    # scale and shift fitted to the object's LiDAR points, which overlapped the true current masks at
+    # mean IoU 0.58 on val, below the flow's 0.70 (unmoved: 0.66; mask_carry.py); every retrain
+    # since trains on the flow's carry, and every one loses the small camera-first objects the shipped
+    # weights recover after they fade (docs/HISTORY.md, sessions 20, 24). A decoder that has only seen
+    # well-placed carries may learn to copy them; one that has seen carries a motion behind, to find
+    # the object near them. At inference the flow moves the carry either way.
+    carry_unwarped: float = 0.0
 
 
 CATEGORY_MODALITIES = {"both": ("img", "pts"), "img": ("img",), "pts": ("pts",)}
@@ -473,6 +484,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
                          f"tracked frame of the clip's {T}, got {burn_in!r}")
     banks = [MemoryBank(max_unprompted=cfg.max_unprompted, max_prompted=cfg.max_prompted) for _ in range(O)]
     second = int(rng.integers(1 + burn_in, T)) if (T > 1 and rng.random() < sim.second_prompt_prob) else -1
+    unwarped = sim.carry_unwarped > 0 and rng.random() < sim.carry_unwarped  # no draw without it: same steps
     total, logs, n = 0.0, {}, 0
 
     def add(loss, parts):
@@ -524,7 +536,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
                 for b, e in zip(banks, entries):
                     b.add(e)
                 continue
-            carried = drop_carry(model.carry_prompts(*prev, feats), rng, sim.carry_drop, sim.carry_none)
+            carried = drop_carry(model.carry_prompts(*prev, feats, use_flow=not unwarped), rng, sim.carry_drop, sim.carry_none)
             carried = jitter_carry(carried, rng, sim.carry_jitter, sim.jitter_shift, sim.jitter_scale)
             out = model.track_step(feats, carried, memories)
             if not burn:
@@ -590,6 +602,50 @@ def score_reading(model: SAM4DLite, ds, rng: np.random.Generator, clips: int = 6
     return out
 
 
+class WeightAverage:
+    """An average of a model's weights over the last steps of a run (``TrainConfig.ema``).
+
+    After the n-th optimizer step every floating-point tensor of the state dict moves toward the
+    model's: ``avg <- d * avg + (1 - d) * w`` with ``d = min(decay, (n - 1) / n)``; integer buffers
+    are the model's. So the average is the plain mean of the weights after steps 1..n while n is
+    under ``1 / (1 - decay)``, then an exponential moving average over about that many steps: the
+    weights the run started from (an ``--init`` stage's) have no share in it, and a short run
+    averages what it has. Not in the paper (SAM2's training keeps no average); our option against
+    the variance between runs, measured in ``TrainConfig.ema``'s comment. With a cosine schedule the
+    last steps barely move the weights, so a window of ~100 steps (0.99) reaches back to where the
+    learning rate is still a quarter of its peak.
+    """
+
+    def __init__(self, model: torch.nn.Module, decay: float):
+        if not 0 < decay < 1:
+            raise ValueError(f"WeightAverage decay must be in (0, 1), got {decay!r}")
+        self.decay, self.updates = float(decay), 0
+        self.shadow = {k: v.detach().clone() for k, v in model.state_dict().items() if v.is_floating_point()}
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        d = min(self.decay, self.updates / (self.updates + 1))
+        for k, v in model.state_dict().items():
+            if k in self.shadow:
+                self.shadow[k].mul_(d).add_(v.detach(), alpha=1.0 - d)
+        self.updates += 1
+
+    def weights(self, model: torch.nn.Module) -> dict:
+        """The model's state dict with the averaged tensors in place of its own."""
+        return {k: self.shadow[k].clone() if k in self.shadow else v.detach().clone()
+                for k, v in model.state_dict().items()}
+
+    def state_dict(self) -> dict:
+        return {"decay": self.decay, "updates": self.updates, "shadow": self.shadow}
+
+    def load_state_dict(self, state: dict) -> None:
+        if set(state["shadow"]) != set(self.shadow):
+            raise ValueError("the checkpoint's weight average holds other tensors than this model")
+        self.decay, self.updates = float(state["decay"]), int(state["updates"])
+        for k, v in state["shadow"].items():
+            self.shadow[k].copy_(v)
+
+
 # ---------------------------------------------------------------------------------- the loop
 
 
@@ -628,6 +684,9 @@ class TrainConfig:
     # The encoders' weights held as they are (a second stage's option): no gradient reaches them, so
     # the backward pass skips them and keeps none of their activations (``frozen_encoders``).
     freeze_encoders: bool = False
+    # Decay of an average of the weights kept beside them (WeightAverage), 0: none. With it the run
+    # also writes OUT/ema.pt, a checkpoint of the averaged weights (``--export`` ships that one).
+    ema: float = 0.0
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
 
@@ -642,12 +701,14 @@ class TrainConfig:
             "frames_per_sequence": (self.frames_per_sequence >= 1, ">= 1"),
             "voxel_size": (self.voxel_size >= 0, ">= 0 (0: the model config's)"),
             "decode_points": (0 < self.decode_points <= 1, "in (0, 1]"),
+            "ema": (0 <= self.ema < 1, "in [0, 1) (0: no average)"),
             "sim.carry_drop": (0 <= self.sim.carry_drop <= 1, "in [0, 1]"),
             "sim.both_masks": (0 <= self.sim.both_masks <= 1, "in [0, 1]"),
             "sim.carry_none": (0 <= self.sim.carry_none <= 1, "in [0, 1]"),
             "sim.carry_jitter": (0 <= self.sim.carry_jitter <= 1, "in [0, 1]"),
             "sim.jitter_shift": (0 <= self.sim.jitter_shift <= 1, "in [0, 1]"),
             "sim.jitter_scale": (0 <= self.sim.jitter_scale < 1, "in [0, 1)"),
+            "sim.carry_unwarped": (0 <= self.sim.carry_unwarped <= 1, "in [0, 1]"),
             "sim.burn_in": (self.sim.burn_in >= 0 and (self.sim.burn_in == 0 or self.clip_len >= 2),
                             ">= 0, and 0 with clip_len 1 (single frames track nothing)"),
         }
@@ -771,11 +832,16 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
                                     "; warning: without --init they stay at their random initial values"))
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = one_cycle(opt, tc)
+    average = WeightAverage(model, tc.ema) if tc.ema else None
     start, train_seconds = 0, 0.0
     if state is not None:
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
+        if average is not None:
+            if "ema" not in state:
+                raise ValueError(f"--resume with --ema: {ckpt_path} was written without a weight average")
+            average.load_state_dict(state["ema"])
         torch.set_rng_state(state["torch_rng"])
         start = int(state["step"])
         train_seconds = float(state.get("train_seconds", 0.0))
@@ -826,6 +892,8 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         lr_used = sched.get_last_lr()[0]
         opt.step()
         sched.step()
+        if average is not None:
+            average.update(model)
         now = time.perf_counter()
         dt, t_last = now - t_last, now
         train_seconds += dt
@@ -848,17 +916,30 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
                     "config": model.config.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "step": step + 1, "torch_rng": torch.get_rng_state(),
                     "train_config": asdict(tc), "train_seconds": train_seconds, "peak_rss_mb": peak_rss_mb(),
+                    **({"ema": average.state_dict()} if average is not None else {}),
                 }, ckpt_path)
-    if rank == 0 and check_scores and start < tc.steps and (stop_after is None or start + stop_after >= tc.steps):
-        reading = score_reading(model, ds, np.random.default_rng((tc.seed, tc.steps, 99)))
-        if reading:
-            state = load_checkpoint(ckpt_path)
-            state["score_reading"] = reading
-            atomic_torch_save(state, ckpt_path)
-            print("object score, true mask prompt vs emptied: " +
+    finished = start < tc.steps and (stop_after is None or start + stop_after >= tc.steps)
+    if rank == 0 and average is not None and finished:
+        averaged = copy.deepcopy(model)
+        averaged.load_state_dict(average.weights(model))
+        last = load_checkpoint(ckpt_path)
+        atomic_torch_save({"config": last["config"], "model": averaged.state_dict(), "step": last["step"],
+                           "train_config": last["train_config"], "train_seconds": last["train_seconds"],
+                           "peak_rss_mb": last["peak_rss_mb"], "ema_decay": average.decay}, out_dir / "ema.pt")
+    if rank == 0 and check_scores and finished:
+        runs = [(ckpt_path, model, "")] + ([(out_dir / "ema.pt", averaged, "averaged weights, ")]
+                                           if average is not None else [])
+        for path, m_, what in runs:
+            reading = score_reading(m_, ds, np.random.default_rng((tc.seed, tc.steps, 99)))
+            if not reading:
+                continue
+            saved = load_checkpoint(path)
+            saved["score_reading"] = reading
+            atomic_torch_save(saved, path)
+            print(f"{what}object score, true mask prompt vs emptied: " +
                   "; ".join(f"{m} {v['true']:.2f} vs {v['empty']:.2f}" for m, v in reading.items()))
             if "pts" in reading and not reading["pts"]["reads"]:
-                print("WARNING: the pts object score does not read what a mask prompt holds "
+                print(f"WARNING: {what}the pts object score does not read what a mask prompt holds "
                       "(train.score_reading): tracked, this model keeps an emptied carry as present or loses "
                       "every carried mask. Train this stage again with another --seed.")
     if world > 1:
@@ -895,9 +976,11 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def export_checkpoint(run_dir: str | Path, dest_dir: str | Path | None = None, **info) -> Path:
+def export_checkpoint(run_dir: str | Path, dest_dir: str | Path | None = None, *, weights: str = "last.pt",
+                      **info) -> Path:
     """Ship a run: weights-only checkpoint, training log, curves and a JSON summary into the
-    package's ``checkpoints/`` folder (what ``SAM4DPredictor.from_checkpoint()`` loads)."""
+    package's ``checkpoints/`` folder (what ``SAM4DPredictor.from_checkpoint()`` loads). ``weights``:
+    the run folder's checkpoint to ship (``ema.pt``: the averaged weights of a run with ``--ema``)."""
     import json
     import shutil
 
@@ -907,11 +990,12 @@ def export_checkpoint(run_dir: str | Path, dest_dir: str | Path | None = None, *
     run_dir = Path(run_dir)
     dest_dir = Path(dest_dir) if dest_dir else DEFAULT_CHECKPOINT.parent
     dest_dir.mkdir(parents=True, exist_ok=True)
-    state = load_checkpoint(run_dir / "last.pt")
+    state = load_checkpoint(run_dir / weights)
     model = SAM4DLite(config_from_dict(state["config"]))
     model.load_state_dict(state["model"])
     summary = {"step": state["step"], "train_seconds": state.get("train_seconds"),
-               "peak_rss_mb": state.get("peak_rss_mb"), "train_config": state.get("train_config"), **info}
+               "peak_rss_mb": state.get("peak_rss_mb"), "train_config": state.get("train_config"),
+               **({"ema_decay": state["ema_decay"]} if "ema_decay" in state else {}), **info}
     save_model(dest_dir / DEFAULT_CHECKPOINT.name, model, summary=summary)
     shutil.copyfile(run_dir / "train_log.csv", dest_dir / "train_log.csv")
     plot_curves(run_dir / "train_log.csv", dest_dir / "train_curves.png")
@@ -984,6 +1068,9 @@ def main(argv: list[str] | None = None) -> None:
                    help="largest carry shift, a fraction of the mask's extent")
     p.add_argument("--jitter-scale", type=float, default=SimConfig.jitter_scale,
                    help="carry scales drawn in [1 - s, 1 + s]")
+    p.add_argument("--carry-unwarped", type=float, default=SimConfig.carry_unwarped,
+                   help="probability that a clip's carried image masks stay unmoved instead of following the "
+                        "optical flow (SimConfig.carry_unwarped)")
     p.add_argument("--burn-in", type=int, default=SimConfig.burn_in,
                    help="tracked frames, up to this many per clip (drawn 0..K), decoded without gradient before "
                         "the supervised ones: the carry as the model's own tracking leaves it (SimConfig.burn_in)")
@@ -998,7 +1085,8 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--score-from-mask", action="store_true",
                    help="a new model's object score reads its own decoded mask's peak and area (MaskDecoder.mask_evidence)")
     p.add_argument("--export", action="store_true",
-                   help="afterwards, ship OUT/last.pt into the package (sam4d_lite/checkpoints/) with its log and curves")
+                   help="afterwards, ship OUT/last.pt (OUT/ema.pt with --ema) into the package "
+                        "(sam4d_lite/checkpoints/) with its log and curves")
     for f in fields(TrainConfig):
         if f.type in ("int", "float", int, float) and f.name != "image_size":
             p.add_argument("--" + f.name.replace("_", "-"), type=int if f.type in ("int", int) else float,
@@ -1012,7 +1100,8 @@ def main(argv: list[str] | None = None) -> None:
                      variant=a.variant, image_size=a.image_size, split=a.split, recompute_encoders=a.recompute_encoders,
                      recompute_heads=a.recompute_heads, freeze_encoders=a.freeze_encoders,
                      sim=SimConfig(carry_drop=a.carry_drop, both_masks=a.both_masks, carry_none=a.carry_none, carry_jitter=a.carry_jitter,
-                                   jitter_shift=a.jitter_shift, jitter_scale=a.jitter_scale, burn_in=a.burn_in))
+                                   jitter_shift=a.jitter_shift, jitter_scale=a.jitter_scale, burn_in=a.burn_in,
+                                   carry_unwarped=a.carry_unwarped))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)
@@ -1023,8 +1112,10 @@ def main(argv: list[str] | None = None) -> None:
     if _dist_info()[0] == 0:
         plot_curves(Path(a.out) / "train_log.csv", Path(a.out) / "train_curves.png")
         print(f"checkpoint: {path}")
+        if tc.ema:
+            print(f"averaged weights: {Path(a.out) / 'ema.pt'}")
         if a.export:
-            print(f"shipped: {export_checkpoint(a.out)}")
+            print(f"shipped: {export_checkpoint(a.out, weights='ema.pt' if tc.ema else 'last.pt')}")
 
 
 def tiny_config(**overrides) -> SAM4DConfig:

@@ -107,6 +107,37 @@ def test_resume_equals_uninterrupted(seq_dir, tmp_path):
     assert len(lines) == 1 + 4, "the log has one row per step, across the interruption"
 
 
+def test_weight_average_is_the_mean_then_the_decayed_sum_of_each_steps_weights_and_survives_resume(seq_dir, tmp_path):
+    """--ema 0.6 over 4 steps: the mean of w1, w2, then two decays of 0.6, so OUT/ema.pt holds
+    0.18 w1 + 0.18 w2 + 0.24 w3 + 0.4 w4 (w_t: the weights after step t, from checkpoints taken one
+    step at a time, each a resume; the start's weights have no share); an uninterrupted run's
+    average is the same, and last.pt keeps the raw weights."""
+    from sam4d_lite.checkpoint import load_checkpoint
+
+    kw = dict(data=str(seq_dir), model_config=T.tiny_config(image_size=64), rerun=False, progress=False)
+    tc = tiny_train_config(ckpt_every=1, ema=0.6)
+    w = [None]
+    for t in range(4):
+        T.train(tc, tmp_path / "steps", resume=t > 0, stop_after=1, check_scores=False, **kw)
+        w.append(load_checkpoint(tmp_path / "steps" / "last.pt")["model"])
+    T.train(tc, tmp_path / "full", check_scores=False, **kw)
+    for run in ("steps", "full"):
+        avg = load_checkpoint(tmp_path / run / "ema.pt")
+        assert avg["ema_decay"] == 0.6 and avg["step"] == 4
+        for k, v in avg["model"].items():
+            if not v.is_floating_point():
+                assert torch.equal(v, w[4][k]), k
+                continue
+            want = 0.18 * w[1][k] + 0.18 * w[2][k] + 0.24 * w[3][k] + 0.4 * w[4][k]
+            torch.testing.assert_close(v, want, msg=f"{run}: {k} is not the average")
+    last = load_checkpoint(tmp_path / "full" / "last.pt")["model"]
+    assert all(torch.equal(last[k], w[4][k]) for k in last), "last.pt keeps the raw weights"
+    assert any(not torch.equal(avg["model"][k], last[k]) for k in last)
+    T.train(tiny_train_config(), tmp_path / "plain", stop_after=2, **kw)
+    with pytest.raises(ValueError, match="--resume with --ema"):
+        T.train(tc, tmp_path / "plain", resume=True, **kw)
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -475,6 +506,39 @@ def test_burn_in_frames_track_without_gradient_or_loss(seq_dir, monkeypatch):
         T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights(), burn_in=4)
 
 
+def test_carry_unwarped_leaves_the_carried_image_masks_where_they_were(seq_dir, monkeypatch):
+    """SimConfig.carry_unwarped 1: each tracked frame's image carry is the previous frame's mask
+    probabilities in place (no flow is computed); 0: the flow moves them."""
+    from sam4d_lite import mask_carry
+
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64))
+    clip = ClipDataset([seq_dir], clip_len=3, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
+    flows, carries = [], []
+    real_flow, real_carry = mask_carry.image_flow, model.carry_prompts
+    monkeypatch.setattr(mask_carry, "image_flow", lambda a, b: flows.append(1) or real_flow(a, b))
+
+    def spy(prev, masks, scores, frame, use_flow=True):
+        out = real_carry(prev, masks, scores, frame, use_flow=use_flow)
+        carries.append((masks["img"].detach(), scores["img"].detach(), out))
+        return out
+
+    monkeypatch.setattr(model, "carry_prompts", spy)
+    for p in (1.0, 0.0):
+        flows.clear(), carries.clear()
+        sim = T.SimConfig(second_prompt_prob=0.0, correct_prob=0.0, carry_drop=0.0, carry_unwarped=p)
+        T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
+        assert len(carries) == 2
+        moved = False
+        for logits, scores, out in carries:
+            held = torch.sigmoid(logits) * (scores > 0).float()[:, None, None]
+            for o, pr in enumerate(out):
+                same = torch.allclose(pr.by_modality["img"].mask, held[o])
+                assert same or p == 0.0, "unwarped, the image carry is the previous mask in place"
+                moved |= not same
+        assert (len(flows) == 0) == (p == 1.0) and moved == (p == 0.0), (p, len(flows), moved)
+
+
 def test_the_second_prompt_falls_after_the_burn_in(seq_dir, monkeypatch):
     torch.manual_seed(0)
     model = SAM4DLite(T.tiny_config(image_size=64))
@@ -534,7 +598,7 @@ def test_capped_heap_gives_freed_large_blocks_back():
 
 @pytest.mark.parametrize("field,value", [("steps", 0), ("lr", 0.0), ("pct_start", 1.0), ("clip_len", 0),
                                          ("curriculum", 1.5), ("max_objects", 0), ("grad_clip", -1.0),
-                                         ("decode_points", 0.0), ("decode_points", 1.5)])
+                                         ("decode_points", 0.0), ("decode_points", 1.5), ("ema", 1.0), ("ema", -0.1)])
 def test_train_config_names_a_bad_value(field, value):
     with pytest.raises(ValueError, match=f"TrainConfig.{field} "):
         T.TrainConfig(**{field: value})
@@ -546,6 +610,8 @@ def test_train_config_names_a_bad_value(field, value):
         T.TrainConfig(clip_len=1, sim=T.SimConfig(burn_in=2))
     with pytest.raises(ValueError, match=r"TrainConfig.sim.burn_in \(--burn-in\)"):
         T.TrainConfig(sim=T.SimConfig(burn_in=-1))
+    with pytest.raises(ValueError, match=r"TrainConfig.sim.carry_unwarped \(--carry-unwarped\)"):
+        T.TrainConfig(sim=T.SimConfig(carry_unwarped=1.5))
 
 
 def _lrs(tc):
