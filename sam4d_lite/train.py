@@ -38,6 +38,7 @@ import csv
 import os
 import sys
 import time
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
@@ -977,29 +978,61 @@ def peak_rss_mb() -> float:
 
 
 def export_checkpoint(run_dir: str | Path, dest_dir: str | Path | None = None, *, weights: str = "last.pt",
-                      **info) -> Path:
+                      earlier: Sequence[str | Path] = (), **info) -> Path:
     """Ship a run: weights-only checkpoint, training log, curves and a JSON summary into the
-    package's ``checkpoints/`` folder (what ``SAM4DPredictor.from_checkpoint()`` loads). ``weights``:
-    the run folder's checkpoint to ship (``ema.pt``: the averaged weights of a run with ``--ema``)."""
+    package's ``checkpoints/`` folder (what ``SAM4DPredictor.from_checkpoint()`` loads).
+
+    ``weights``: the run folder's checkpoint to ship (``ema.pt``: the averaged weights of a run with
+    ``--ema``). ``earlier``: the run folders of the stages before it, oldest first (stage 1 of a
+    two-stage recipe, whose ``last.pt`` the run was ``--init`` from): the shipped log holds every
+    stage's rows, numbered on (a ``stage`` column tells them apart and the curves mark where each
+    starts), and the summary's time is their sum, its peak memory their largest, with each stage's
+    own under ``stages``. ``info``: more keys for the summary (a ``recipe``, a note)."""
     import json
-    import shutil
 
     from .checkpoint import save_model
     from .predictor import DEFAULT_CHECKPOINT
 
-    run_dir = Path(run_dir)
+    runs = [Path(r) for r in (*earlier, run_dir)]
+    for r in runs:
+        if not (r / "train_log.csv").is_file():
+            raise FileNotFoundError(f"export_checkpoint: {r} holds no train_log.csv (is it a training run folder?)")
     dest_dir = Path(dest_dir) if dest_dir else DEFAULT_CHECKPOINT.parent
     dest_dir.mkdir(parents=True, exist_ok=True)
-    state = load_checkpoint(run_dir / weights)
+    state = load_checkpoint(runs[-1] / weights)
     model = SAM4DLite(config_from_dict(state["config"]))
     model.load_state_dict(state["model"])
-    summary = {"step": state["step"], "train_seconds": state.get("train_seconds"),
-               "peak_rss_mb": state.get("peak_rss_mb"), "train_config": state.get("train_config"),
+    stages = [load_checkpoint(r / "last.pt") for r in runs[:-1]] + [state]
+    summary = {"step": sum(int(st["step"]) for st in stages),
+               "train_seconds": round(sum(float(st.get("train_seconds") or 0.0) for st in stages), 1),
+               "peak_rss_mb": max(float(st.get("peak_rss_mb") or 0.0) for st in stages),
+               "train_config": state.get("train_config"),
                **({"ema_decay": state["ema_decay"]} if "ema_decay" in state else {}), **info}
+    if len(runs) > 1:
+        summary["stages"] = [{"run": str(r), "steps": int(st["step"]), "train_seconds": st.get("train_seconds"),
+                              "peak_rss_mb": st.get("peak_rss_mb"), "train_config": st.get("train_config"),
+                              **({"score_reading": st["score_reading"]} if "score_reading" in st else {})}
+                             for r, st in zip(runs, stages)]
     save_model(dest_dir / DEFAULT_CHECKPOINT.name, model, summary=summary)
-    shutil.copyfile(run_dir / "train_log.csv", dest_dir / "train_log.csv")
-    plot_curves(run_dir / "train_log.csv", dest_dir / "train_curves.png")
-    (dest_dir / "training.json").write_text(json.dumps(summary, indent=2, default=str))
+    rows, offset = [], 0
+    for i, r in enumerate(runs):
+        with open(r / "train_log.csv", newline="") as f:
+            stage_rows = list(csv.DictReader(f))
+        rows += [{**row, "step": int(row["step"]) + offset, "stage": i + 1} for row in stage_rows]
+        offset += int(stages[i]["step"])
+    cols = list(rows[0]) if rows else ["step"]
+    if len(runs) == 1:
+        cols.remove("stage")
+    tmp = dest_dir / "train_log.csv.tmp"
+    with open(tmp, "w", newline="") as f:
+        wr = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        wr.writeheader()
+        wr.writerows(rows)
+    os.replace(tmp, dest_dir / "train_log.csv")
+    plot_curves(dest_dir / "train_log.csv", dest_dir / "train_curves.png")
+    tmp = dest_dir / "training.json.tmp"
+    tmp.write_text(json.dumps(summary, indent=2, default=str))
+    os.replace(tmp, dest_dir / "training.json")
     return dest_dir / DEFAULT_CHECKPOINT.name
 
 

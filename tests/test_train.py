@@ -138,6 +138,38 @@ def test_weight_average_is_the_mean_then_the_decayed_sum_of_each_steps_weights_a
         T.train(tc, tmp_path / "plain", resume=True, **kw)
 
 
+def test_export_ships_two_stages_as_one_run(seq_dir, tmp_path):
+    """export_checkpoint(stage 2, earlier=[stage 1], weights="ema.pt"): the shipped weights are the
+    averaged ones, the log holds both stages' rows numbered on, the summary adds their times and
+    keeps the larger peak."""
+    import json
+
+    from sam4d_lite.checkpoint import load_checkpoint, load_model
+
+    kw = dict(data=str(seq_dir), model_config=T.tiny_config(image_size=64), rerun=False, progress=False,
+              check_scores=False)
+    T.train(tiny_train_config(steps=3), tmp_path / "s1", **kw)
+    T.train(tiny_train_config(steps=2, ema=0.5), tmp_path / "s2", init=tmp_path / "s1" / "last.pt", **kw)
+    path = T.export_checkpoint(tmp_path / "s2", tmp_path / "ship", weights="ema.pt", earlier=[tmp_path / "s1"],
+                               recipe="two stages")
+    shipped, avg = load_model(path).state_dict(), load_checkpoint(tmp_path / "s2" / "ema.pt")["model"]
+    assert all(torch.equal(shipped[k], avg[k]) for k in avg)
+    rows = (tmp_path / "ship" / "train_log.csv").read_text().splitlines()
+    assert rows[0].endswith(",stage")
+    assert [(r.split(",")[0], r.split(",")[-1]) for r in rows[1:]] == [("1", "1"), ("2", "1"), ("3", "1"),
+                                                                         ("4", "2"), ("5", "2")]
+    summary = json.loads((tmp_path / "ship" / "training.json").read_text())
+    s1, s2 = (load_checkpoint(tmp_path / r / "last.pt") for r in ("s1", "s2"))
+    assert summary["step"] == 5 and summary["recipe"] == "two stages" and summary["ema_decay"] == 0.5
+    assert summary["train_seconds"] == pytest.approx(s1["train_seconds"] + s2["train_seconds"], abs=0.1)
+    assert summary["peak_rss_mb"] == max(s1["peak_rss_mb"], s2["peak_rss_mb"])
+    assert [st["steps"] for st in summary["stages"]] == [3, 2]
+    assert (tmp_path / "ship" / "train_curves.png").stat().st_size > 0
+    assert not list((tmp_path / "ship").glob("*.tmp"))
+    with pytest.raises(FileNotFoundError, match="train_log.csv"):
+        T.export_checkpoint(tmp_path / "s2", tmp_path / "ship", earlier=[tmp_path])
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
