@@ -124,14 +124,14 @@ rr.log(
 if not trained:
     print("(untrained model: the numbers are chance level; run it with the trained checkpoint)")
 
-# %% Read the last row first. With the shipped weights, an empty memory tracks as well as the
+# %% Read the last row first. With session 5's weights, an empty memory tracks as well as the
 # default (dev split, 72 objects, first-frame mask: 59.4 / 74.8 image / LiDAR mIoU without memory,
 # 59.1 / 74.2 with it): the model tracks by the mask carry (`mask_carry.py`, the previous frame's
 # masks as this frame's dense prompt), and its memory attention, trained where the carry already
 # answers every frame, learned almost nothing (with the carry switched off it tracks nothing at
 # all). So on these weights a selection rule can only move the figures a little: to study memory
 # rules, first train a model that needs its memory, e.g. `python -m sam4d_lite.train ... --carry-none
-# 0.5`, which withholds half the carries in training (a 100-step fine-tune of the shipped weights
+# 0.5`, which withholds half the carries in training (a 100-step fine-tune of those weights
 # with it: still 0.6 / 0.0 with the carry off - the memory path needs a longer run than that).
 
 # %% A new LiDAR encoder. Any module whose `forward(points)` returns `LidarFeatures` (strides 16, 8

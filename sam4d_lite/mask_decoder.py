@@ -301,10 +301,10 @@ class MaskDecoder(nn.Module):
         is smaller by log(1 / share), 0.69 at 0.5, against a spread of ~1 between true and emptied
         prompts; the peak does not depend on it.
 
-        Measured, and off in the shipped model and the recipe (session 21): 4 of 4 stage-1 runs with
-        it read the LiDAR mask (without it 2 of 7). The recipe with it at ``--decode-points 0.5``
-        gave dev semi mask 72.1 / 79.5 (shipped 72.6 / 78.3) and test 77.3 / 80.2, short of the
-        image target; with every point its one run gave dev 68.2 / 77.0."""
+        Measured (session 21): 4 of 4 stage-1 runs with it read the LiDAR mask (without it 2 of
+        7). The recipe with it at ``--decode-points 0.5`` gave dev semi mask 72.1 / 79.5 (session
+        5's weights 72.6 / 78.3) and test 77.3 / 80.2; with every point its one run gave dev 68.2 /
+        77.0. On in the recipe's stage 1 and so in the weights shipped since session 24."""
         lg = logits.detach().flatten(2)
         peak = lg.amax(dim=(1, 2)).clamp(-20.0, 20.0) / 10.0
         area = torch.log1p(torch.sigmoid(lg).sum(-1)).mean(1) / 5.0

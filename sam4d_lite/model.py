@@ -79,11 +79,11 @@ class SAM4DConfig:
     use_ego_motion: bool = True
     prompt_fields: bool = True  # our addition for from-scratch CPU training, see prompt_fields.py
     carry_masks: bool = True  # our addition: previous masks as the dense prompt when tracking, see mask_carry.py
-    # Our addition, off in the shipped model: the prompt fields' token-level sums enter the object
+    # Our addition, off in the shipped model and the recipe: the prompt fields' token-level sums enter the object
     # score (MaskDecoder.score_evidence; train --score-evidence).
     score_evidence: bool = False
-    # Our addition, off in the shipped model: the decoded mask's peak logit and soft area enter the
-    # object score (MaskDecoder.mask_evidence; train --score-from-mask).
+    # Our addition, on in the shipped model (session 24) and the recipe's stage 1: the decoded mask's
+    # peak logit and soft area enter the object score (MaskDecoder.mask_evidence; train --score-from-mask).
     score_from_mask: bool = False
     # How the image carry moves: "flow", or "still" (the ego-motion for an object whose LiDAR points
     # stand still, the flow for the others; mask_carry.warp_still, which says why "flow" stays).

@@ -242,12 +242,12 @@ class SAM4DPredictor:
         fading itself. Semi-supervised, first-frame mask, image / LiDAR mIoU: session 19's retrained
         model dev 71.0 / 79.4 -> 71.8 / 80.2 (its objects first seen by the camera alone 58.7 / 64.0 ->
         60.7 / 66.2), test 76.2 / 86.2 -> 77.2 / 86.9; session 17's stage 1 with session 19's stage 2 dev
-        71.5 / 77.9 -> 71.7 / 78.3; the shipped weights dev 72.6 / 78.3 -> 72.7 /
-        78.2, test 80.5 / 87.8 -> 79.9 / 87.3. Not a help to the shipped weights, so off.
+        71.5 / 77.9 -> 71.7 / 78.3; session 5's weights dev 72.6 / 78.3 -> 72.7 /
+        78.2, test 80.5 / 87.8 -> 79.9 / 87.3. Not a help to session 5's weights, so off.
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
-        object covers 1.56x as many tokens and mask cells. The shipped model, on val, semi-supervised
+        object covers 1.56x as many tokens and mask cells. Session 5's weights, on val, semi-supervised
         image / LiDAR mIoU: first-frame mask 59.0 / 62.8 at 256 -> 65.0 / 69.0 at 320, box 55.3 / 59.3
         -> 59.9 / 61.7, 1 click 49.0 / 53.4 -> 51.3 / 55.4 (``model.TEST_SCALE`` has the sweep).
     """

@@ -220,7 +220,7 @@ class SimConfig:
     # On a tracked frame, each object's carry is withheld altogether (no dense prompt in either
     # modality) with this probability: that frame is tracked from memory alone, as SAM2 tracks every
     # frame. Without it the carry answers every tracked frame and the memory attention learns
-    # nothing (measured on the shipped weights: dev semi mask 59.1 / 74.2 with the memory bank,
+    # nothing (measured on session 5's weights: dev semi mask 59.1 / 74.2 with the memory bank,
     # 59.4 / 74.8 with an empty one). 0.5 for a 100-step fine-tune did not teach it either
     # (docs/HISTORY.md, session 11): a recipe that needs the memory has to start from stage 2.
     carry_none: float = 0.0
@@ -228,9 +228,9 @@ class SimConfig:
     # (``jitter_carry``) with this probability: MaskTrack's deformed previous masks (Perazzi et al.,
     # CVPR 2017). In 2-4 frame training clips the carry is rarely as far off as after 15 frames of
     # tracking, so the decoder learns to trust it; at inference it then follows its own drift.
-    # Measured, 100 steps from the shipped weights (4-frame clips, lr 1e-3), dev semi image / LiDAR
+    # Measured, 100 steps from session 5's weights (4-frame clips, lr 1e-3), dev semi image / LiDAR
     # mIoU, first-frame mask; box: 0.5 gave 62.1 / 72.1, 54.4 / 59.0; the same fine-tune without it
-    # 62.3 / 74.7, 53.1 / 61.3 (the shipped weights 61.0 / 74.3, 53.9 / 61.6): the LiDAR lost, so 0.
+    # 62.3 / 74.7, 53.1 / 61.3 (session 5's weights 61.0 / 74.3, 53.9 / 61.6): the LiDAR lost, so 0.
     carry_jitter: float = 0.0
     jitter_shift: float = 0.15  # the largest shift, a fraction of the mask's extent along each axis
     jitter_scale: float = 0.15  # scales drawn in [1 - s, 1 + s] about the mask's centroid
@@ -250,7 +250,7 @@ class SimConfig:
     # are decoded without gradient and without loss, ahead of the clip's supervised frames (the data
     # set reads ``clip_len + burn_in`` frames). Why: at inference a tracked frame's carry has been
     # through up to 19 frames of the model's own decoding, in training through 3 at most, and
-    # retrains track camera-first objects as well as the shipped weights for 3 frames after the
+    # retrains track camera-first objects as well as session 5's weights for 3 frames after the
     # prompt, then fade (dev image IoU 1 / 3 / 16 frames on: 70 / 59 / 48, shipped 71 / 63 / 61;
     # docs/HISTORY.md, session 20). Scheduled sampling's remedy (Bengio et al., NeurIPS 2015): train
     # on the carries the model itself makes after k frames. A frame without gradient costs its
@@ -263,7 +263,7 @@ class SimConfig:
     burn_in: int = 0
     # Our addition (``run_clip``): with this probability a clip's carried image masks are not moved
     # by the optical flow (they stay where the previous frame had them; the LiDAR carry still moves
-    # by the ego-motion). Why: the shipped weights (session 5) were trained on a carry moved by a
+    # by the ego-motion). Why: session 5's weights were trained on a carry moved by a
     # scale and shift fitted to the object's LiDAR points, which overlapped the true current masks at
     # mean IoU 0.58 on val, below the flow's 0.70 (unmoved: 0.66; mask_carry.py); every retrain
     # since trains on the flow's carry, and every one loses the small camera-first objects the shipped
@@ -448,7 +448,7 @@ def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
       Their losses part by step 50: CPU float sums are not bit-reproducible across runs.
     - ``--score-evidence`` (``MaskDecoder.score_evidence``) gives the score that content directly.
       With it the recipe at 0.5 trained in 38.7 min at a 3.58 GB peak, and its scores read the
-      carries. It tracks better than the rerun above but worse than the shipped weights: dev semi
+      carries. It tracks better than the rerun above but worse than session 5's weights: dev semi
       mask 66.2 / 63.2 against 72.6 / 78.3. Small objects' LiDAR masks go empty while they are
       scored present. With every point and ``--score-evidence`` too (70.7 / 66.1, session 19): the
       evidence path, not the subset, costs the LiDAR (``SimConfig.both_masks`` was tried against the
@@ -687,6 +687,11 @@ class TrainConfig:
     freeze_encoders: bool = False
     # Decay of an average of the weights kept beside them (WeightAverage), 0: none. With it the run
     # also writes OUT/ema.pt, a checkpoint of the averaged weights (``--export`` ships that one).
+    # Measured (session 24, the recipe's 300-step stage 2 at 0.99, two runs from two stage 1s; the
+    # raw last.pt against ema.pt of the same run): dev semi mask 72.5 / 76.8 -> 72.4 / 78.1 and
+    # 72.0 / 77.1 -> 72.1 / 77.8; test semi mask 79.3 / 81.3 -> 80.1 / 86.8 and 77.9 / 81.9 ->
+    # 77.0 / 82.6: the LiDAR +0.7 to +5.5 in all four, the image within +-1. The shipped weights are
+    # the first run's average. Off by default (the recipe's stage 2 sets it).
     ema: float = 0.0
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)

@@ -234,7 +234,7 @@ def test_the_object_score_reads_its_own_masks_peak_and_area(seq):
     model.decode(f0, prompts, cond, multimask=True).object_score["pts"].sum().backward()
     assert dec.mask_evidence_proj["pts"].weight.grad.abs().sum() > 0
     assert all(p.grad is None or not p.grad.any() for p in dec.hyper.parameters())
-    # A checkpoint written before the switch existed (the shipped one) was trained without it.
+    # A checkpoint written before the switch existed (session 5's shipped one) was trained without it.
     cfg = model.config.to_dict()
     del cfg["score_from_mask"]
     assert SAM4DLite(config_from_dict(cfg)).mask_decoder.mask_evidence_proj is None
@@ -287,7 +287,7 @@ def test_the_object_score_reads_the_prompt_fields_token_sums(seq):
         torch.testing.assert_close(seen[0], seen[1] + ev["pts"])
         torch.testing.assert_close(out.masks["pts"], plain.masks["pts"])
         assert (out.object_score["pts"][0] - out.object_score["pts"][1]).abs() > 1e-3
-    # A checkpoint written before the switch existed (the shipped one) was trained without it.
+    # A checkpoint written before the switch existed (session 5's shipped one) was trained without it.
     cfg = model.config.to_dict()
     del cfg["score_evidence"]
     assert SAM4DLite(config_from_dict(cfg)).mask_decoder.evidence_proj is None
