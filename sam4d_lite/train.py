@@ -269,7 +269,8 @@ class SimConfig:
     # since trains on the flow's carry, and every one loses the small camera-first objects the shipped
     # weights recover after they fade (docs/HISTORY.md, sessions 20, 24). A decoder that has only seen
     # well-placed carries may learn to copy them; one that has seen carries a motion behind, to find
-    # the object near them. At inference the flow moves the carry either way.
+    # the object near them. At inference the flow moves the carry either way. Not measured yet
+    # (session 24's run was stopped for time), so off.
     carry_unwarped: float = 0.0
 
 
