@@ -504,8 +504,8 @@ def _record_burn_in(model, monkeypatch):
     track, carry, memory, loss = model.track_step, model.carry_prompts, model.encode_memory, T.step_loss
     model.track_step = lambda feats, *a, **k: calls["track"].append((feats.frame_idx, torch.is_grad_enabled())) \
         or track(feats, *a, **k)
-    model.carry_prompts = lambda prev, m, s, feats: calls["carry"].append((prev.frame_idx, feats.frame_idx)) \
-        or carry(prev, m, s, feats)
+    model.carry_prompts = lambda prev, m, s, feats, **k: calls["carry"].append((prev.frame_idx, feats.frame_idx)) \
+        or carry(prev, m, s, feats, **k)
     model.encode_memory = lambda feats, *a, **k: calls["memory"].append(feats.frame_idx) or memory(feats, *a, **k)
 
     def counted(*a, **k):
