@@ -266,7 +266,7 @@ class SimConfig:
     # by the ego-motion). Why: session 5's weights were trained on a carry moved by a
     # scale and shift fitted to the object's LiDAR points, which overlapped the true current masks at
     # mean IoU 0.58 on val, below the flow's 0.70 (unmoved: 0.66; mask_carry.py); every retrain
-    # since trains on the flow's carry, and every one loses the small camera-first objects the shipped
+    # since trains on the flow's carry, and every one loses the small camera-first objects session 5's
     # weights recover after they fade (docs/HISTORY.md, sessions 20, 24). A decoder that has only seen
     # well-placed carries may learn to copy them; one that has seen carries a motion behind, to find
     # the object near them. At inference the flow moves the carry either way. Not measured yet
@@ -615,7 +615,7 @@ class WeightAverage:
     averages what it has. Not in the paper (SAM2's training keeps no average); our option against
     the variance between runs, measured in ``TrainConfig.ema``'s comment. With a cosine schedule the
     last steps barely move the weights, so a window of ~100 steps (0.99) reaches back to where the
-    learning rate is still a quarter of its peak.
+    learning rate is still about a third of its peak (the recipe's 300-step stage 2).
     """
 
     def __init__(self, model: torch.nn.Module, decay: float):
