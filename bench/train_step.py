@@ -7,7 +7,10 @@ CPU, peak memory <= 4 GB).
 Times the shipped recipe's two kinds of step (README, "Training"): stage 1 (single frames, 24
 objects) and stage 2 (4-frame clips, 12 objects, the mask carry), each over the same clips, from
 the shipped weights, on freshly generated train-split sequences (the recipe's 24, of 40 frames).
-``--freeze-encoders`` holds the encoders in stage 2 as ``train --freeze-encoders`` does;
+The defaults are session 5's recipe; the one that trained the shipped weights since session 24 is
+``--decode-points 0.5 --no-recompute-heads --stage-steps 500 300`` (its ``--ema`` adds one
+average update a step: median stage-2 step 3.88 s with it, 3.97 s without, two runs, session 24). ``--freeze-encoders`` holds the encoders in stage
+2 as ``train --freeze-encoders`` does;
 ``--stage-steps`` forecasts a recipe of other lengths. ``recipe_minutes`` is the two stages' step
 counts times these means: a forecast of
 ``train_seconds``, not a measurement of a run (the clips of a run vary; stage 2's first fifth has
