@@ -4,7 +4,7 @@ CPU, peak memory <= 4 GB).
     python bench/train_step.py [--steps 6] [--decode-points 1.0] [--no-recompute-heads] [--freeze-encoders]
                                [--stage-steps 500 220] [--sequences 24]
 
-Times the shipped recipe's two kinds of step (README, "Training"): stage 1 (single frames, 24
+Times the training recipe's two kinds of step (README, "Training"): stage 1 (single frames, 24
 objects) and stage 2 (4-frame clips, 12 objects, the mask carry), each over the same clips, from
 the shipped weights, on freshly generated train-split sequences (the recipe's 24, of 40 frames).
 The defaults are session 5's recipe; the one that trained the shipped weights since session 24 is
