@@ -269,8 +269,12 @@ class SimConfig:
     # since trains on the flow's carry, and every one loses the small camera-first objects session 5's
     # weights recover after they fade (docs/HISTORY.md, sessions 20, 24). A decoder that has only seen
     # well-placed carries may learn to copy them; one that has seen carries a motion behind, to find
-    # the object near them. At inference the flow moves the carry either way. Not measured yet
-    # (session 24's run was stopped for time), so off.
+    # the object near them. At inference the flow moves the carry either way. Measured (session 24,
+    # one run at 0.5 against the same command without it, the recipe's 300-step stage 2 from one
+    # stage 1, raw / averaged weights): dev semi mask 72.5 / 76.8 -> 72.4 / 75.1, 72.4 / 78.1 -> 72.0
+    # / 79.4; test 79.3 / 81.3 -> 79.1 / 75.2, 80.1 / 86.8 -> 79.1 / 81.8; image click -> LiDAR +2.7 /
+    # +2.0. The image as before, the test LiDAR 5-6 points lower; a stage 2 ~18% faster (no flow to
+    # compute: 16.1 min against 19.5 for the same command uncontended in session 23). Off.
     carry_unwarped: float = 0.0
 
 
@@ -688,11 +692,12 @@ class TrainConfig:
     freeze_encoders: bool = False
     # Decay of an average of the weights kept beside them (WeightAverage), 0: none. With it the run
     # also writes OUT/ema.pt, a checkpoint of the averaged weights (``--export`` ships that one).
-    # Measured (session 24, the recipe's 300-step stage 2 at 0.99, two runs from two stage 1s; the
-    # raw last.pt against ema.pt of the same run): dev semi mask 72.5 / 76.8 -> 72.4 / 78.1 and
-    # 72.0 / 77.1 -> 72.1 / 77.8; test semi mask 79.3 / 81.3 -> 80.1 / 86.8 and 77.9 / 81.9 ->
-    # 77.0 / 82.6: the LiDAR +0.7 to +5.5 in all four, the image within +-1. The shipped weights are
-    # the first run's average. Off by default (the recipe's stage 2 sets it).
+    # Measured (session 24, the recipe's 300-step stage 2 at 0.99, two runs from two stage 1s and a
+    # third with --carry-unwarped 0.5; the raw last.pt against ema.pt of the same run): dev semi
+    # mask 72.5 / 76.8 -> 72.4 / 78.1, 72.0 / 77.1 -> 72.1 / 77.8, 72.4 / 75.1 -> 72.0 / 79.4; test
+    # semi mask 79.3 / 81.3 -> 80.1 / 86.8, 77.9 / 81.9 -> 77.0 / 82.6, 79.1 / 75.2 -> 79.1 / 81.8:
+    # the LiDAR +0.7 to +6.6 in all six, the image within +-1. The shipped weights are the first
+    # run's average. Off by default (the recipe's stage 2 sets it).
     ema: float = 0.0
     sim: SimConfig = field(default_factory=SimConfig)
     weights: LossWeights = field(default_factory=LossWeights)
