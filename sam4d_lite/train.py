@@ -1029,14 +1029,12 @@ def export_checkpoint(run_dir: str | Path, dest_dir: str | Path | None = None, *
     for i, r in enumerate(runs):
         with open(r / "train_log.csv", newline="") as f:
             stage_rows = list(csv.DictReader(f))
-        rows += [{**row, "step": int(row["step"]) + offset, "stage": i + 1} for row in stage_rows]
+        stage = {"stage": i + 1} if len(runs) > 1 else {}  # one run's log ships as it is
+        rows += [{**row, "step": int(row["step"]) + offset, **stage} for row in stage_rows]
         offset += int(stages[i]["step"])
-    cols = list(rows[0]) if rows else ["step"]
-    if len(runs) == 1:
-        cols.remove("stage")
     tmp = dest_dir / "train_log.csv.tmp"
     with open(tmp, "w", newline="") as f:
-        wr = csv.DictWriter(f, fieldnames=cols, extrasaction="ignore")
+        wr = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["step"])
         wr.writeheader()
         wr.writerows(rows)
     os.replace(tmp, dest_dir / "train_log.csv")

@@ -166,6 +166,8 @@ def test_export_ships_two_stages_as_one_run(seq_dir, tmp_path):
     assert [st["steps"] for st in summary["stages"]] == [3, 2]
     assert (tmp_path / "ship" / "train_curves.png").stat().st_size > 0
     assert not list((tmp_path / "ship").glob("*.tmp"))
+    T.export_checkpoint(tmp_path / "s1", tmp_path / "one")  # one run: its log ships as it is
+    assert (tmp_path / "one" / "train_log.csv").read_text() == (tmp_path / "s1" / "train_log.csv").read_text()
     with pytest.raises(FileNotFoundError, match="train_log.csv"):
         T.export_checkpoint(tmp_path / "s2", tmp_path / "ship", earlier=[tmp_path])
 
