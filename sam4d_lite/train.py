@@ -10,9 +10,10 @@ One step is one 8-frame clip with up to 6 objects, tracked frame by frame as at 
   random frame is too (up to 2 prompted frames). The first prompt of each object is its true
   mask (0.5), a click (0.25) or a box (0.25), in one modality: chosen at random when the object is
   in both, else the one it is in. Corrective clicks (on the first frame with probability
-  ``correct_prob``, and on the second prompted frame) are sampled from the error region of the
-  modality doing worse — a positive click in a missed region, a negative one on a false
-  positive — and come with the previous mask logits as a dense prompt, as SAM and SAM2 do.
+  ``correct_prob``, and on the second prompted frame; ``correct_clicks`` in a row, 1 by default)
+  are sampled from the error region of the modality doing worse — a positive click in a missed
+  region, a negative one on a false positive — and come with the previous mask logits as a dense
+  prompt, as SAM and SAM2 do.
 - Losses as SAM2's: focal (x20) + dice (x1) on masks, L1 between predicted and actual IoU (x1),
   object-score cross-entropy (x1). With several candidates only the best one's mask loss
   backpropagates, while the IoU head learns every candidate's IoU (SAM2's ``supervise_all_iou``;
@@ -210,6 +211,15 @@ class SimConfig:
     first_prompt_probs: tuple[float, float, float] = (0.5, 0.25, 0.25)  # mask, click, box
     second_prompt_prob: float = 0.5
     correct_prob: float = 0.5
+    # Corrective clicks in a row on a corrected frame (the first frame when ``correct_prob`` draws
+    # it, and the second prompted frame): each one in the error region the previous click left,
+    # the clicks accumulating and the newest logits the dense prompt, every decode supervised, as
+    # SAM2 samples its correction points (the paper: "other hyperparameters align with SAM2").
+    # Why more than one: the evaluation's interactive protocols (Fig. 6) give a frame three clicks
+    # in a row, which training at 1 never shows; three clicks on small objects made their frames
+    # worse (docs/HISTORY.md, session 25). Each click costs a decoder pass with gradient, and as
+    # the clip's loss is the mean over its decodes, more clicks weigh the prompted frames more.
+    correct_clicks: int = 1
     box_noise: float = 0.1
     # Our addition (with mask_carry.py): on a tracked frame, each object's carried mask is emptied
     # in one random modality with this probability. At inference an object entering a modality's
@@ -500,6 +510,14 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
         for k, v in parts.items():
             logs[k] = logs.get(k, 0.0) + v
 
+    def correct(out, prompts, cf, feats, memories):
+        """``sim.correct_clicks`` corrective clicks in a row on this frame, each decode supervised."""
+        for _ in range(sim.correct_clicks):
+            prompts = [corrective_prompt(model, out, cf, o, prompts[o], rng) for o in range(O)]
+            out = model.track_step(feats, prompts, memories)
+            add(*step_loss(model, out, cf, feats, w))
+        return out, prompts
+
     prev = None  # (features, mask logits, object scores) of the previous frame, for the mask carry
 
     for t, cf in enumerate(clip.frames):
@@ -520,9 +538,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
                 out = model.track_step(feats, prompts, memories, multimask=single)
                 add(*step_loss(model, out, cf, feats, w))
                 if rng.random() < sim.correct_prob:
-                    prompts = [corrective_prompt(model, out, cf, o, prompts[o], rng) for o in range(O)]
-                    out = model.track_step(feats, prompts, memories)
-                    add(*step_loss(model, out, cf, feats, w))
+                    out, prompts = correct(out, prompts, cf, feats, memories)
                 if T == 1:  # nothing reads a single frame's memory or carry
                     continue
                 # A mask prompt is the frame's output and its memory, as SAM2 keeps it.
@@ -548,9 +564,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
             if not burn:
                 add(*step_loss(model, out, cf, feats, w))
             if t == second:
-                prompts = [corrective_prompt(model, out, cf, o, None, rng) for o in range(O)]
-                out = model.track_step(feats, prompts, memories)
-                add(*step_loss(model, out, cf, feats, w))
+                out, prompts = correct(out, [None] * O, cf, feats, memories)
             if t == T - 1:  # the clip's last memory would never be read
                 break
             entries = model.encode_memory(feats, out, is_prompted=t == second)
@@ -721,6 +735,7 @@ class TrainConfig:
             "sim.jitter_shift": (0 <= self.sim.jitter_shift <= 1, "in [0, 1]"),
             "sim.jitter_scale": (0 <= self.sim.jitter_scale < 1, "in [0, 1)"),
             "sim.carry_unwarped": (0 <= self.sim.carry_unwarped <= 1, "in [0, 1]"),
+            "sim.correct_clicks": (self.sim.correct_clicks >= 1, ">= 1"),
             "sim.burn_in": (self.sim.burn_in >= 0 and (self.sim.burn_in == 0 or self.clip_len >= 2),
                             ">= 0, and 0 with clip_len 1 (single frames track nothing)"),
         }
@@ -1113,6 +1128,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--carry-unwarped", type=float, default=SimConfig.carry_unwarped,
                    help="probability that a clip's carried image masks stay unmoved instead of following the "
                         "optical flow (SimConfig.carry_unwarped)")
+    p.add_argument("--correct-clicks", type=int, default=SimConfig.correct_clicks,
+                   help="corrective clicks in a row on a corrected frame, each in the error region the last left "
+                        "(SimConfig.correct_clicks; SAM2 samples several)")
     p.add_argument("--burn-in", type=int, default=SimConfig.burn_in,
                    help="tracked frames, up to this many per clip (drawn 0..K), decoded without gradient before "
                         "the supervised ones: the carry as the model's own tracking leaves it (SimConfig.burn_in)")
@@ -1143,7 +1161,7 @@ def main(argv: list[str] | None = None) -> None:
                      recompute_heads=a.recompute_heads, freeze_encoders=a.freeze_encoders,
                      sim=SimConfig(carry_drop=a.carry_drop, both_masks=a.both_masks, carry_none=a.carry_none, carry_jitter=a.carry_jitter,
                                    jitter_shift=a.jitter_shift, jitter_scale=a.jitter_scale, burn_in=a.burn_in,
-                                   carry_unwarped=a.carry_unwarped))
+                                   carry_unwarped=a.carry_unwarped, correct_clicks=a.correct_clicks))
     cfg = (SAM4DConfig.base if a.config == "base" else SAM4DConfig.lite)(image_size=a.image_size)
     if a.tiny:
         cfg = tiny_config(image_size=a.image_size)

@@ -594,12 +594,13 @@ def test_the_second_prompt_falls_after_the_burn_in(seq_dir, monkeypatch):
 def test_train_with_burn_in_reads_the_extra_frames(seq_dir, tmp_path):
     from sam4d_lite.checkpoint import load_checkpoint
 
-    # clip_len 3 + burn_in 2 is the sequence's 5 frames
+    # clip_len 3 + burn_in 2 is the sequence's 5 frames; --correct-clicks rides along to the config
     T.main(["--out", str(tmp_path / "b"), "--tiny", "--image-size", "64", "--data", str(seq_dir), "--no-rerun",
             "--steps", "3", "--clip-len", "3", "--burn-in", "2", "--max-objects", "2", "--min-pixels", "4",
-            "--min-points", "2"])
+            "--min-points", "2", "--correct-clicks", "2"])
     ck = load_checkpoint(tmp_path / "b" / "last.pt")
     assert ck["step"] == 3 and ck["train_config"]["sim"]["burn_in"] == 2
+    assert ck["train_config"]["sim"]["correct_clicks"] == 2
 
 
 _HEAP_PROBE = """
@@ -735,3 +736,55 @@ def test_score_reading_tells_a_score_that_reads_the_mask_from_one_that_only_sees
     T.train(tiny_train_config(steps=2), tmp_path / "run", **kw)
     ck = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
     assert set(ck["score_reading"]) == {"img", "pts"} and ck["step"] == 2
+
+
+def test_correct_clicks_accumulate_in_the_error_region_each_decode_supervised(seq_dir, monkeypatch):
+    """SimConfig.correct_clicks 3: a corrected frame (the first with correct_prob 1, the second
+    prompted one) takes three clicks in a row, each sampled from the error region of the output the
+    click before it left, the clicks kept and the newest logits as the dense prompt; every decode
+    has its loss. The default is one."""
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64))
+    clip = ClipDataset([seq_dir], clip_len=3, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
+    O = len(clip.obj_ids)
+    calls, losses, outs = [], [], []
+    real_prompt, real_loss, real_track = T.corrective_prompt, T.step_loss, model.track_step
+
+    def spy_prompt(model_, out, cf, o, prev, rng):
+        new = real_prompt(model_, out, cf, o, prev, rng)
+        n = lambda p: sum(len(mp.points) for mp in p.by_modality.values() if mp.points is not None) if p else 0
+        calls.append((cf.input.frame_idx, o, n(prev), n(new), out is outs[-1], new))
+        return new
+
+    monkeypatch.setattr(T, "corrective_prompt", spy_prompt)
+    monkeypatch.setattr(T, "step_loss", lambda *a: losses.append(a[2].input.frame_idx) or real_loss(*a))
+    monkeypatch.setattr(model, "track_step", lambda *a, **k: outs.append(real_track(*a, **k)) or outs[-1])
+    f = [cf.input.frame_idx for cf in clip.frames]
+    sim = T.SimConfig(first_prompt_probs=(0.0, 1.0, 0.0), second_prompt_prob=0.0, correct_prob=1.0, correct_clicks=3)
+    with torch.no_grad():
+        T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
+    assert losses == [f[0]] * 4 + f[1:], "the first prompt and three corrections, then the tracked frames"
+    assert [c[0] for c in calls] == [f[0]] * 3 * O
+    for o in range(O):
+        mine = [c for c in calls if c[1] == o]
+        # one first click; each correction adds at most one (none where nothing is wrong)
+        assert [c[2] for c in mine[1:]] == [c[3] for c in mine[:-1]], "each correction starts from the last one's clicks"
+        assert all(c[3] - c[2] in (0, 1) for c in mine) and mine[0][2] == 1
+        assert all(c[4] for c in mine), "each click is sampled from the newest output"
+        for c in mine:
+            assert all(mp.mask is not None for mp in c[5].by_modality.values() if mp.points is not None)
+    calls.clear(), losses.clear()
+    sim = T.SimConfig(first_prompt_probs=(1.0, 0.0, 0.0), second_prompt_prob=1.0, correct_prob=0.0, correct_clicks=2)
+    with torch.no_grad():
+        T.run_clip(model, clip, np.random.default_rng(3), sim, T.LossWeights())
+    second = [c[0] for c in calls]
+    assert len(set(second)) == 1 and second[0] in f[1:] and len(second) == 2 * O
+    assert sorted(losses) == sorted(f + second[:1] * 2), "the second prompted frame: its tracked decode and two corrections"
+    assert all(c[2] == 0 for c in calls[:O]), "the second prompted frame's first correction starts from no clicks"
+    calls.clear(), losses.clear()
+    sim = T.SimConfig(first_prompt_probs=(0.0, 1.0, 0.0), second_prompt_prob=0.0, correct_prob=1.0)
+    with torch.no_grad():
+        T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
+    assert losses == [f[0]] * 2 + f[1:] and len(calls) == O, "the default: one correction"
+    with pytest.raises(ValueError, match="--correct-clicks"):
+        T.TrainConfig(sim=T.SimConfig(correct_clicks=0))
