@@ -750,10 +750,27 @@ def test_correct_clicks_accumulate_in_the_error_region_each_decode_supervised(se
     calls, losses, outs = [], [], []
     real_prompt, real_loss, real_track = T.corrective_prompt, T.step_loss, model.track_step
 
+    def in_error(out, cf, o, prev, new):
+        """Whether the click ``new`` adds to ``prev`` falls where ``out``'s mask disagrees with the truth."""
+        for m, mp in new.by_modality.items():
+            old = prev.by_modality.get(m) if prev else None
+            if mp.points is None or (old is not None and old.points is not None and len(old.points) == len(mp.points)):
+                continue
+            xy = mp.points[-1]
+            if m == "img":
+                S = model.config.image_size
+                lg = torch.nn.functional.interpolate(out.masks["img"][o][None, None], size=(S, S), mode="bilinear",
+                                                     align_corners=False)[0, 0]
+                y, x = int(xy[1]), int(xy[0])
+                return bool((lg[y, x] > 0) != cf.img_gt[o][y, x])
+            i = int((torch.as_tensor(cf.input.points).float() - xy).norm(dim=1).argmin())
+            return bool((out.masks["pts"][o][i] > 0) != cf.pts_gt[o][i])
+        return None  # no click added (nothing wrong)
+
     def spy_prompt(model_, out, cf, o, prev, rng):
         new = real_prompt(model_, out, cf, o, prev, rng)
         n = lambda p: sum(len(mp.points) for mp in p.by_modality.values() if mp.points is not None) if p else 0
-        calls.append((cf.input.frame_idx, o, n(prev), n(new), out is outs[-1], new))
+        calls.append((cf.input.frame_idx, o, n(prev), n(new), out is outs[-1], new, in_error(out, cf, o, prev, new)))
         return new
 
     monkeypatch.setattr(T, "corrective_prompt", spy_prompt)
@@ -764,13 +781,14 @@ def test_correct_clicks_accumulate_in_the_error_region_each_decode_supervised(se
     with torch.no_grad():
         T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
     assert losses == [f[0]] * 4 + f[1:], "the first prompt and three corrections, then the tracked frames"
-    assert [c[0] for c in calls] == [f[0]] * 3 * O
+    assert [c[0] for c in calls] == [f[0]] * 3 * O and any(c[6] for c in calls), "clicks were added and checked"
     for o in range(O):
         mine = [c for c in calls if c[1] == o]
         # one first click; each correction adds at most one (none where nothing is wrong)
         assert [c[2] for c in mine[1:]] == [c[3] for c in mine[:-1]], "each correction starts from the last one's clicks"
         assert all(c[3] - c[2] in (0, 1) for c in mine) and mine[0][2] == 1
         assert all(c[4] for c in mine), "each click is sampled from the newest output"
+        assert all(c[6] is (True if c[3] > c[2] else None) for c in mine), "each added click lies in its error region"
         for c in mine:
             assert all(mp.mask is not None for mp in c[5].by_modality.values() if mp.points is not None)
     calls.clear(), losses.clear()
