@@ -32,7 +32,7 @@ import torch
 
 from .mask_carry import WARPS
 from .metrics import StreamScores, iou
-from .predictor import CARRY_BLEND, CROSS_REFINE, CROSS_ROUNDS, LIDAR_SUPPORT
+from .predictor import CARRY_BLEND, CROSS_REFINE, CROSS_ROUNDS, LIDAR_SUPPORT, PICKUP_MARGIN
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
 THING_CLASS_NAMES = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
@@ -780,7 +780,7 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
 def build_predictor(checkpoint: str | None, variant: str, device: str, carry_warp: str | None = None,
                     **predictor_kwargs):
     """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
-    (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``cross_refine``, ``carry_blend``,
+    (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``pickup_margin``, ``cross_refine``, ``carry_blend``,
     ``lidar_support``, ``lift_clicks``, ``still_geometry``, ``cluster_bound``, ``cluster_fill``,
     ``image_window``, ``image_size``); ``carry_warp``
     overrides the config's."""
@@ -803,6 +803,7 @@ def _predictor(args, checkpoint: str | None, variant: str):
     """``build_predictor`` with the command line's device, overlap and cross-modal transfer rules."""
     return build_predictor(checkpoint, variant, args.device, non_overlap="off" if args.allow_overlap else args.non_overlap,
                            cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
+                           pickup_margin=args.pickup_margin,
                            cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
                            lidar_support=args.lidar_support, lift_clicks=not args.no_lift_clicks,
                            still_geometry=args.still_geometry, cluster_bound=args.cluster_bound,
@@ -898,6 +899,9 @@ def main(argv: list[str] | None = None) -> int:
                         f"modality (default {CROSS_ROUNDS}; 0: the paper's predictor)")
     p.add_argument("--no-cross-pickup", action="store_true",
                    help="do not pick an object up in a modality from the other's carried mask (the paper's predictor)")
+    p.add_argument("--pickup-margin", type=float, default=PICKUP_MARGIN,
+                   help="how far below 0 a picked-up modality's object score may be and still take the object "
+                        f"(default {PICKUP_MARGIN}; 0: the decoder's own threshold)")
     p.add_argument("--cross-refine", nargs="*", choices=("img", "pts"), default=list(CROSS_REFINE),
                    help="modalities re-decoded on tracked frames with the other's mask moved across "
                         f"(default {' '.join(CROSS_REFINE)}; none given: the paper's predictor)")

@@ -56,6 +56,18 @@ DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "sam4d_lite.pt"
 # val and test within 0.6), so 3 stays.
 CROSS_ROUNDS = 3
 CROSS_REFINE = ("img",)  # modalities re-decoded on tracked frames with the other's mask moved across
+# How far below 0 a picked-up modality's object score may be and still take the object
+# (SAM4DPredictor pickup_margin). Semi-supervised, first-frame mask, image / LiDAR mIoU, margin 0 ->
+# 1 -> 2, for three trainings of the shipped recipe (session 26; chosen on dev, 12 sequences):
+#   dev   shipped 72.4 / 78.1 -> 72.2 / 77.9 -> 72.3 / 78.0
+#         s25a    72.6 / 75.6 -> 72.8 / 79.1 -> 72.3 / 78.0
+#         s25b    70.0 / 67.5 -> 71.9 / 74.5 -> 72.0 / 74.9
+#   test  shipped 80.1 / 86.8 -> 80.1 / 86.8 -> 80.1 / 86.8
+#         s25a    77.4 / 72.5 -> 78.5 / 80.8 -> 78.5 / 80.8
+#         s25b    78.5 / 71.7 -> 79.1 / 76.9 -> 79.4 / 77.6
+# It changes the models whose LiDAR did not pick up the cars the camera saw first and leaves the
+# one that did; the three draws' dev LiDAR spread 67.5-78.1 narrows to 74.5-79.1.
+PICKUP_MARGIN = 1.0
 # Share of the carried mask in a tracked frame's logits, per modality (SAM4DPredictor carry_blend).
 # Semi-supervised image / LiDAR mIoU, 320 px, image share 0 -> 0.3 (first-frame mask; box):
 #   dev (72 objects)  59.1 / 74.2, 52.6 / 62.7 -> 61.0 / 74.3, 53.9 / 61.6   (0.5: 60.9 / 74.4, 54.3 / 62.1)
@@ -168,6 +180,14 @@ class SAM4DPredictor:
         is at ``CROSS_ROUNDS``).
       cross_pickup: on a propagated frame, a modality where the object was judged absent takes the
         other modality's carried mask moved across (our addition; False is the paper's predictor).
+      pickup_margin: on a frame where ``cross_pickup`` gave a modality its carry, that modality's
+        object score is raised by this margin before anything reads it: the object is picked up
+        where the decoder, prompted with the other modality's mask, scores it above -margin (our
+        addition; 0 is the decoder's own threshold). A car first seen by the camera that drives into
+        the LiDAR scores -0.2 to -0.8 there in some trained models (test 1:65, 2:76; an absent object
+        -3 to -4), so their LiDAR never picks it up, and the image, whose mask of a small car does
+        not grow as it comes closer, loses the LiDAR's help (``cross_refine``) as well.
+        ``PICKUP_MARGIN`` has the sweep.
       cross_refine: the modalities whose tracked masks come from a second decoder pass, in which each
         modality's dense prompt is its own first-pass mask or the other modality's moved across,
         whichever is higher (our addition; ``()`` is the paper's predictor). The image only by
@@ -257,7 +277,9 @@ class SAM4DPredictor:
                  cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
                  lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, still_geometry: bool = True,
                  cluster_bound: bool = True, cluster_fill: bool = True, image_window: bool = False,
-                 image_size: int | None = None):
+                 image_size: int | None = None, pickup_margin: float = PICKUP_MARGIN):
+        if isinstance(pickup_margin, bool) or not isinstance(pickup_margin, (int, float)) or not pickup_margin >= 0:
+            raise ValueError(f"pickup_margin must be a number >= 0, got {pickup_margin!r}")
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
             raise ValueError(f"cross_rounds must be an int >= 0, got {cross_rounds!r}")
         both = all(m in model.modalities for m in ("img", "pts"))  # transfer needs both modalities
@@ -268,6 +290,7 @@ class SAM4DPredictor:
         self.non_overlap = modes[non_overlap]
         self.cross_rounds = int(cross_rounds) if both else 0
         self.cross_pickup = bool(cross_pickup) and both
+        self.pickup_margin = float(pickup_margin) if self.cross_pickup else 0.0
         bad = [m for m in cross_refine if m not in ("img", "pts")]
         if bad or isinstance(cross_refine, str):
             raise ValueError(f"cross_refine must be a tuple of modalities ('img', 'pts'), got {cross_refine!r}")
@@ -613,20 +636,29 @@ class SAM4DPredictor:
             scores = {m: torch.tensor([r.object_score[m] for r in res], device=self.device) for m in self.modalities}
             prompts = dict(zip((o.obj_id for o in have), self.model.carry_prompts(prev, masks, scores, frame)))
         carried = [prompts.get(o.obj_id) for o in objs]
-        if self.cross_pickup:
-            for p in carried:
-                self._pick_up(p, frame)
-        return carried
+        picked = [self._pick_up(p, frame) if self.cross_pickup else () for p in carried]
+        return carried, picked
 
-    def _pick_up(self, carried: ObjectPrompt | None, frame: FrameFeatures) -> None:
+    def _pick_up(self, carried: ObjectPrompt | None, frame: FrameFeatures) -> tuple[str, ...]:
         """An empty carry (judged absent there on the previous frame) takes the other modality's
-        carried mask moved across, when that one holds the object (``mask_transfer.py``); in place."""
+        carried mask moved across, when that one holds the object (``mask_transfer.py``); in place.
+        Returns the modalities that took one."""
         if carried is None:
-            return
+            return ()
+        took = []
         for m in self.modalities:
             mine, theirs = carried.by_modality[m].mask, carried.by_modality[other(m)].mask
             if float(mine.max()) <= 0.5 and holds_object(theirs):
                 carried.by_modality[m].mask = transfer(theirs[None], other(m), m, frame)[0]
+                took.append(m)
+        return tuple(took)
+
+    def _accept_pickup(self, out: TrackOutput, picked: list[tuple[str, ...]]) -> None:
+        """``pickup_margin``: the object score of a modality whose carry was picked up from the
+        other modality raised by the margin; in place."""
+        for b, mods in enumerate(picked):
+            for m in mods:
+                out.object_score[m][b] = out.object_score[m][b] + self.pickup_margin
 
     def _cross_refine(self, frame: FrameFeatures, out: TrackOutput, cond) -> TrackOutput:
         """A tracked frame decoded a second time, each modality's dense prompt the max of its own
@@ -747,9 +779,11 @@ class SAM4DPredictor:
                 else:
                     obj.results.pop(t, None)
             if todo:
-                prompts = self._carried(state, t - step, todo, frame)
+                prompts, picked = self._carried(state, t - step, todo, frame)
                 cond = self.model.condition(frame, [o.bank.select(t, reverse) for o in todo])
                 out = self.model.decode(frame, prompts, cond)
+                if self.pickup_margin:
+                    self._accept_pickup(out, picked)
                 bound = self.cluster_bound or self.cluster_fill
                 if bound:  # first: the image's second pass is prompted with the bounded LiDAR mask
                     self._bound_lidar(frame, out, prompts)

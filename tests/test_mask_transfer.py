@@ -245,18 +245,62 @@ def test_an_empty_carry_picks_the_object_up_from_the_other_modality(seq, frame):
     pts[sel] = 0.9
     h4, w4 = frame.image.s4.shape[-2:]
     carried = ObjectPrompt({"img": ModalityPrompt(mask=torch.zeros(h4, w4)), "pts": ModalityPrompt(mask=pts.clone())})
-    pred._pick_up(carried, frame)
+    assert pred._pick_up(carried, frame) == ("img",)  # the modalities that took a carry
     assert torch.allclose(carried.by_modality["img"].mask, T.lidar_to_image(pts[None], frame)[0])
     assert torch.equal(carried.by_modality["pts"].mask, pts)  # the modality that holds the object is untouched
     # A carry that holds the object in both is left alone; so is one that holds it in neither.
     both = ObjectPrompt({"img": ModalityPrompt(mask=torch.full((h4, w4), 0.7)), "pts": ModalityPrompt(mask=pts.clone())})
-    pred._pick_up(both, frame)
+    assert pred._pick_up(both, frame) == ()
     assert torch.equal(both.by_modality["img"].mask, torch.full((h4, w4), 0.7))
     none = ObjectPrompt({"img": ModalityPrompt(mask=torch.zeros(h4, w4)), "pts": ModalityPrompt(mask=torch.zeros(frame.num_points))})
-    pred._pick_up(none, frame)
+    assert pred._pick_up(none, frame) == ()
     assert not none.by_modality["img"].mask.any()
     off = SAM4DPredictor(pred.model, cross_pickup=False)
     assert not off.cross_pickup
+
+
+def test_a_picked_up_modality_takes_the_object_within_the_pickup_margin(seq, monkeypatch):
+    """An object given an image mask whose LiDAR the decoder always scores at -0.5: the first
+    tracked frame picks the LiDAR up from the image carry, and there the stored LiDAR score is
+    -0.5 + margin (present at a margin of 1, absent at 0); the image score, whose carry was its
+    own, is the same under both margins."""
+    torch.manual_seed(0)
+    model = SAM4DLite(tiny_config())
+    got, picks = {}, {}
+    for margin in (0.0, 1.0):
+        pred = SAM4DPredictor(model, cross_rounds=0, cross_refine=(), pickup_margin=margin)
+        state = pred.init_state(seq)
+        oid, _ = _visible_object(seq, pred.frame_features(state, 0))
+        real_decode, real_pick = pred.model.decode, pred._pick_up
+        took = []
+
+        def lowered(f, prompts, cond, real=real_decode, **kw):
+            r = real(f, prompts, cond, **kw)
+            r.object_score["pts"] = torch.full_like(r.object_score["pts"], -0.5)
+            return r
+
+        def pick(carried, frame, real=real_pick, took=took):
+            took.append(real(carried, frame))
+            return took[-1]
+
+        monkeypatch.setattr(pred.model, "decode", lowered)
+        monkeypatch.setattr(pred, "_pick_up", pick)
+        pred.add_new_mask(state, 0, oid, seq.frames[0].instance_maps["FRONT"] == oid, modality="img")
+        assert state.objects[oid].results[0].object_score["pts"] == pytest.approx(-0.5)  # absent: an empty carry
+        list(pred.propagate_in_video(state, max_frame_num_to_track=1))
+        monkeypatch.undo()
+        got[margin], picks[margin] = state.objects[oid].results[1].object_score, took
+    assert picks[0.0] == picks[1.0] == [("pts",)]
+    assert got[0.0]["pts"] == pytest.approx(-0.5) and got[1.0]["pts"] == pytest.approx(0.5)
+    assert got[0.0]["img"] == got[1.0]["img"]
+
+
+def test_pickup_margin_must_be_a_number_at_least_zero():
+    model = SAM4DLite(tiny_config())
+    for bad in (-0.5, "1", True):
+        with pytest.raises(ValueError, match="pickup_margin"):
+            SAM4DPredictor(model, pickup_margin=bad)
+    assert SAM4DPredictor(model, cross_pickup=False, pickup_margin=2.0).pickup_margin == 0.0  # nothing is picked up
 
 
 def test_cross_rounds_must_be_a_count():
