@@ -181,9 +181,11 @@ class SAM4DPredictor:
       cross_pickup: on a propagated frame, a modality where the object was judged absent takes the
         other modality's carried mask moved across (our addition; False is the paper's predictor).
       pickup_margin: on a frame where ``cross_pickup`` gave a modality its carry, that modality's
-        object score is raised by this margin before anything reads it: the object is picked up
-        where the decoder, prompted with the other modality's mask, scores it above -margin (our
-        addition; 0 is the decoder's own threshold). A car first seen by the camera that drives into
+        first-pass object score is raised by this margin before anything reads it: the object is
+        picked up where the decoder, prompted with the other modality's mask, scores it above
+        -margin (our addition; 0 is the decoder's own threshold). A modality that takes a second
+        pass (``cross_refine``, the image by default) keeps that pass's own score, as measured: the
+        margin acts there only through the first pass's presence, which gates the moved masks. A car first seen by the camera that drives into
         the LiDAR scores -0.2 to -0.8 there in some trained models (test 1:65, 2:76; an absent object
         -3 to -4), so their LiDAR never picks it up, and the image, whose mask of a small car does
         not grow as it comes closer, loses the LiDAR's help (``cross_refine``) as well.
@@ -654,8 +656,8 @@ class SAM4DPredictor:
         return tuple(took)
 
     def _accept_pickup(self, out: TrackOutput, picked: list[tuple[str, ...]]) -> None:
-        """``pickup_margin``: the object score of a modality whose carry was picked up from the
-        other modality raised by the margin; in place."""
+        """``pickup_margin``: the first-pass object score of a modality whose carry was picked up
+        from the other modality, raised by the margin; in place."""
         for b, mods in enumerate(picked):
             for m in mods:
                 out.object_score[m][b] = out.object_score[m][b] + self.pickup_margin
