@@ -33,6 +33,7 @@ import torch
 from .mask_carry import WARPS
 from .metrics import StreamScores, iou
 from .predictor import CARRY_BLEND, CROSS_REFINE, CROSS_ROUNDS, LIDAR_SUPPORT, PICKUP_MARGIN
+from .utils import machine_info
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
 THING_CLASS_NAMES = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
@@ -505,7 +506,8 @@ def run_all(args) -> dict:
 
     seqs = sel(seqs_raw)
     out = {"checkpoint": str(args.checkpoint or "shipped"), "num_sequences": len(seqs), "lidar_scope": args.lidar_scope,
-           "num_objects": sum(len(o) for _, o in seqs), "frames": args.frames, "sections": {}}
+           "num_objects": sum(len(o) for _, o in seqs), "frames": args.frames, "sections": {},
+           "machine": machine_info()}  # the figures move by ~1 point between CPUs (float rounding over 20 frames)
     sec = out["sections"]
     bar = tqdm(total=9, desc="evaluate --all", disable=quiet)
 
@@ -808,7 +810,7 @@ def _predictor(args, checkpoint: str | None, variant: str):
                            lidar_support=args.lidar_support, lift_clicks=not args.no_lift_clicks,
                            still_geometry=args.still_geometry, cluster_bound=args.cluster_bound,
                            cluster_fill=args.cluster_fill, image_window=args.image_window, image_size=args.image_size,
-                           carry_warp=args.carry_warp)
+                           carry_warp=args.carry_warp, carry_returned=args.carry_returned)
 
 
 def evaluate(args) -> dict:
@@ -837,7 +839,7 @@ def evaluate(args) -> dict:
     for r in rows:
         r["variant"] = args.variant
     return {"protocol": args.protocol, "variant": args.variant, "checkpoint": str(args.checkpoint or "shipped"),
-            "num_sequences": len(seqs), "num_objects": n_obj, "rows": rows}
+            "num_sequences": len(seqs), "num_objects": n_obj, "rows": rows, "machine": machine_info()}
 
 
 def _share(text: str) -> tuple[str, float]:
@@ -892,6 +894,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--image-window", action="store_true",
                    help="lower a tracked image mask's cells outside a window around its carried mask "
                         "(SAM4DPredictor(image_window=True); off by default)")
+    p.add_argument("--carry-returned", action="store_true",
+                   help="carry a tracked image mask as returned at the camera's resolution (guided), not the "
+                        "decoder's stride-4 logits (SAM4DPredictor(carry_returned=True))")
     p.add_argument("--no-lift-clicks", action="store_true",
                    help="do not add an image click's LiDAR point as a LiDAR click (the paper's predictor)")
     p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,

@@ -456,11 +456,11 @@ def mask_to_logits(modality: str, mask: torch.Tensor, frame: FrameFeatures) -> t
     +-10 inside/outside. SAM2 keeps a mask prompt as the output of its frame and as what the memory
     encoder sees; the predictor and the trainer both use this."""
     mask = mask.float().to(frame.points.device)
-    if modality == "img":
+    if modality == "img":  # (H, W), or (B, H, W) for B objects
         h4, w4 = frame.image.s4.shape[-2:]
-        mode = "area" if mask.shape[0] > h4 else "bilinear"
-        mask = F.interpolate(mask[None, None], size=(h4, w4), mode=mode)[0, 0]
-        return (mask - MASK_CELL_COVER) * 20.0
+        mode = "area" if mask.shape[-2] > h4 else "bilinear"
+        cover = F.interpolate(mask.reshape(-1, 1, *mask.shape[-2:]), size=(h4, w4), mode=mode)
+        return (cover.reshape(*mask.shape[:-2], h4, w4) - MASK_CELL_COVER) * 20.0
     return (mask - 0.5) * 20.0
 
 

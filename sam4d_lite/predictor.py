@@ -266,6 +266,20 @@ class SAM4DPredictor:
         60.7 / 66.2), test 76.2 / 86.2 -> 77.2 / 86.9; session 17's stage 1 with session 19's stage 2 dev
         71.5 / 77.9 -> 71.7 / 78.3; session 5's weights dev 72.6 / 78.3 -> 72.7 /
         78.2, test 80.5 / 87.8 -> 79.9 / 87.3. Not a help to session 5's weights, so off.
+      carry_returned: a tracked frame's image carry is the previous frame's image mask as the
+        predictor returned it (the stride-4 logits upsampled along the image's edges,
+        ``guided_upsampling.py``), taken back to stride 4 as a given mask prompt is stored
+        (``model.mask_to_logits``), instead of the decoder's stride-4 logits (our addition, off by
+        default). Why: a small car coming closer grows by a few per cent of its size a frame, under
+        a stride-4 cell, and the decoder keeps a small mask's size (test 1:65: the mask stays at
+        70-100 pixels while the car grows to 230), while the guided filter moves a boundary a pixel
+        or two to where the colour changes; carried, that growth adds up frame by frame instead of
+        being lost in the next decode. Measured (session 27, semi mask,
+        image / LiDAR mIoU, off -> on): test (3 sequences) shipped 81.1 / 86.9 -> 81.3 / 90.3, a new
+        run of the recipe 80.4 / 86.9 -> 81.5 / 89.0; but dev (12 sequences, the split options are
+        chosen on) shipped 69.1 / 74.9 -> 69.1 / 73.9, the new run 68.9 / 75.6 -> 67.8 / 75.7. Not a
+        gain where it is chosen, so off; the decoder, trained on its own stride-4 carries, reads a
+        given-mask-like carry differently, and a model trained with it might not.
       image_size: the side of the square model image the predictor runs the model at (default: the
         config's ``test_image_size``, else its trained ``image_size``). Our addition: the camera image
         is resized to it, so a model trained at 256 can look at the 256 px camera at 320, where each
@@ -279,7 +293,7 @@ class SAM4DPredictor:
                  cross_refine: tuple[str, ...] = CROSS_REFINE, carry_blend: dict[str, float] | None = None,
                  lidar_support: float = LIDAR_SUPPORT, lift_clicks: bool = True, still_geometry: bool = True,
                  cluster_bound: bool = True, cluster_fill: bool = True, image_window: bool = False,
-                 image_size: int | None = None, pickup_margin: float = PICKUP_MARGIN):
+                 image_size: int | None = None, pickup_margin: float = PICKUP_MARGIN, carry_returned: bool = False):
         if isinstance(pickup_margin, bool) or not isinstance(pickup_margin, (int, float)) or not pickup_margin >= 0:
             raise ValueError(f"pickup_margin must be a number >= 0, got {pickup_margin!r}")
         if not isinstance(cross_rounds, (int, np.integer)) or cross_rounds < 0:
@@ -317,6 +331,9 @@ class SAM4DPredictor:
         if not isinstance(image_window, (bool, np.bool_)):
             raise ValueError(f"image_window must be a bool, got {image_window!r}")
         self.image_window = bool(image_window) and "img" in model.modalities
+        if not isinstance(carry_returned, (bool, np.bool_)):
+            raise ValueError(f"carry_returned must be a bool, got {carry_returned!r}")
+        self.carry_returned = bool(carry_returned) and "img" in model.modalities
         self.lift_clicks = bool(lift_clicks) and both
         cfg = model.config
         self.image_size = int(image_size or cfg.test_image_size or cfg.image_size)
@@ -636,6 +653,8 @@ class SAM4DPredictor:
             res = [o.results[prev_idx] for o in have]
             masks = {m: torch.stack([r.logits[m].float() for r in res]).to(self.device) for m in self.modalities}
             scores = {m: torch.tensor([r.object_score[m] for r in res], device=self.device) for m in self.modalities}
+            if self.carry_returned:  # the image masks as returned, re-expressed as a given mask is stored
+                masks["img"] = mask_to_logits("img", self.model.upsample_image_logits(masks["img"], prev) > 0, prev)
             prompts = dict(zip((o.obj_id for o in have), self.model.carry_prompts(prev, masks, scores, frame)))
         carried = [prompts.get(o.obj_id) for o in objs]
         picked = [self._pick_up(p, frame) if self.cross_pickup else () for p in carried]

@@ -52,6 +52,7 @@ from .mask_transfer import other
 from .memory import MemoryBank
 from .model import SAM4DConfig, SAM4DLite, TrackOutput, build_sam4d, mask_to_logits
 from .prompts import ModalityPrompt, ObjectPrompt
+from .utils import machine_info
 
 # ---------------------------------------------------------------------------------- prompt simulation
 
@@ -943,6 +944,7 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
                     "config": model.config.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
                     "scheduler": sched.state_dict(), "step": step + 1, "torch_rng": torch.get_rng_state(),
                     "train_config": asdict(tc), "train_seconds": train_seconds, "peak_rss_mb": peak_rss_mb(),
+                    "machine": machine_info(),  # the seconds are this CPU's: 2-core hosts differ up to ~2x
                     **({"ema": average.state_dict()} if average is not None else {}),
                 }, ckpt_path)
     finished = start < tc.steps and (stop_after is None or start + stop_after >= tc.steps)
@@ -1032,11 +1034,12 @@ def export_checkpoint(run_dir: str | Path, dest_dir: str | Path | None = None, *
     summary = {"step": sum(int(st["step"]) for st in stages),
                "train_seconds": round(sum(float(st.get("train_seconds") or 0.0) for st in stages), 1),
                "peak_rss_mb": max(float(st.get("peak_rss_mb") or 0.0) for st in stages),
-               "train_config": state.get("train_config"),
+               "train_config": state.get("train_config"), "machine": state.get("machine"),
                **({"ema_decay": state["ema_decay"]} if "ema_decay" in state else {}), **info}
     if len(runs) > 1:
         summary["stages"] = [{"run": str(r), "steps": int(st["step"]), "train_seconds": st.get("train_seconds"),
                               "peak_rss_mb": st.get("peak_rss_mb"), "train_config": st.get("train_config"),
+                              "machine": st.get("machine"),
                               **({"score_reading": st["score_reading"]} if "score_reading" in st else {})}
                              for r, st in zip(runs, stages)]
     save_model(dest_dir / DEFAULT_CHECKPOINT.name, model, summary=summary)

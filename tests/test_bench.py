@@ -58,3 +58,32 @@ def test_machine_info_says_what_a_timing_ran_on():
     assert info["cpu_count"] == os.cpu_count() and info["cpu"] and info["torch"].startswith("2.")
     assert info["torch_threads"] >= 1
     json.dumps(info)  # goes into the benchmarks' JSON as is
+
+
+def _bench_module(name: str):
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_fingerprint_hashes_each_stage_and_tells_rounding_from_results(capsys):
+    import numpy as np
+    import torch
+
+    mod = _bench_module("fingerprint")
+    x = np.array([0.25, -2.5], np.float32)
+    d = mod.digest([x, torch.tensor([1, 2])])
+    assert d["abs_sum"] == 5.75 and d["count"] == 4 and len(d["sha"]) == 16  # |0.25| + |-2.5| + 1 + 2
+    assert mod.digest([torch.from_numpy(x)]) == mod.digest([x])  # a tensor hashes as its array
+    # The last bit changes the hash and not the 7-digit sum: rounding is told apart from a result.
+    y = np.nextafter(x, np.float32(1))
+    assert mod.digest([y])["sha"] != mod.digest([x])["sha"] and mod.digest([y])["abs_sum"] == 2.75
+    assert mod.digest([x.reshape(2, 1)])["sha"] != mod.digest([x])["sha"]  # the shape counts
+    res = mod.main(["--frames", "3"])
+    assert set(res) >= {"data", "flow", "encoders", "tracking", "packages", "machine"}
+    assert set(res["data"]) == {"images", "depths", "instance_maps", "points", "point_labels", "poses"}
+    assert res["data"]["images"]["count"] == 3 * 256 * 256 * 3  # three frames of the 256 px FRONT camera
+    assert res["tracking"]["objects"] > 0 and 0 < res["tracking"]["mean_iou"] <= 1
+    assert '"tracking"' in capsys.readouterr().out

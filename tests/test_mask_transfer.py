@@ -376,3 +376,41 @@ def test_the_first_cross_round_moves_the_prompted_modality_only(seq, frame):
     # A source the object score calls absent moves nothing.
     out.object_score["img"] = -torch.ones(1)
     assert pred._cross_prompt(click, out, frame, into=("pts",)) is None
+
+
+def test_carry_returned_carries_the_image_mask_as_returned(seq, monkeypatch):
+    """carry_returned: the image carry of a tracked frame is the previous frame's image mask as the
+    predictor returned it (camera resolution, guided), taken back to stride 4 as a given mask is
+    stored: each cell's covered share against MASK_CELL_COVER, x20. Camera 96 x 64 over stride-4
+    cells 16 x 16: the share is the mean of a 6 x 4 block, computed here by a reshape."""
+    torch.manual_seed(0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()), carry_returned=True, still_geometry=False, cross_rounds=0,
+                          cross_refine=())
+    state = pred.init_state(seq)
+    oid, _ = _visible_object(seq, pred.frame_features(state, 0))
+    real_decode, real_carry = pred.model.decode, pred.model.carry_prompts
+    carried = []
+
+    def present(f, prompts, cond, **kw):  # every object present, so that every carry holds its mask
+        r = real_decode(f, prompts, cond, **kw)
+        for m in r.object_score:
+            r.object_score[m] = r.object_score[m].abs() + 1.0
+        return r
+
+    def record(prev, masks, scores, frame, **kw):
+        carried.append(masks["img"].clone())
+        return real_carry(prev, masks, scores, frame, **kw)
+
+    monkeypatch.setattr(pred.model, "decode", present)
+    monkeypatch.setattr(pred.model, "carry_prompts", record)
+    pred.add_new_mask(state, 0, oid, seq.frames[0].instance_maps["FRONT"] == oid, modality="img")
+    outs = {f: out for f, _, out in pred.propagate_in_video(state, max_frame_num_to_track=2)}
+    returned = outs[1]["img"][0] > 0
+    assert returned.shape == (64, 96) and returned.any()
+    cover = returned.float().reshape(16, 4, 16, 6).mean((1, 3))
+    assert len(carried) == 2 and torch.allclose(carried[1][0], (cover - 0.4) * 20.0, atol=1e-5)
+
+
+def test_carry_returned_must_be_a_bool():
+    with pytest.raises(ValueError, match="carry_returned"):
+        SAM4DPredictor(SAM4DLite(tiny_config()), carry_returned="yes")
