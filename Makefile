@@ -60,6 +60,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/engine.py
 	$(BIN)/python bench/decoder_diagnostics.py
 	$(BIN)/python bench/train_step.py
+	$(BIN)/python bench/fingerprint.py
 
 clean:
 	rm -rf $(VENV) out runs *.egg-info
