@@ -806,3 +806,17 @@ def test_correct_clicks_accumulate_in_the_error_region_each_decode_supervised(se
     assert losses == [f[0]] * 2 + f[1:] and len(calls) == O, "the default: one correction"
     with pytest.raises(ValueError, match="--correct-clicks"):
         T.TrainConfig(sim=T.SimConfig(correct_clicks=0))
+
+
+@pytest.mark.skipif(not torch.backends.mkl.is_available(), reason="torch's BLAS here is not MKL")
+def test_importing_the_package_puts_mkl_in_its_reproducible_mode_and_keeps_a_users_choice():
+    """MKL_VERBOSE prints each BLAS call with its CNR (conditional numerical reproducibility) mode:
+    after `import sam4d_lite` a matrix product runs in CNR:AUTO, unless MKL_CBWR was set already."""
+    import subprocess
+
+    code = "import sam4d_lite, torch; torch.randn(64, 48) @ torch.randn(48, 32)"
+    for preset, mode in ((None, "AUTO"), ("COMPATIBLE", "COMPATIBLE")):
+        env = {k: v for k, v in os.environ.items() if k != "MKL_CBWR"}
+        env.update({"MKL_VERBOSE": "1", **({"MKL_CBWR": preset} if preset else {})})
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True).stdout
+        assert f"CNR:{mode} " in out, out[-400:]
