@@ -507,7 +507,7 @@ def run_all(args) -> dict:
     seqs = sel(seqs_raw)
     out = {"checkpoint": str(args.checkpoint or "shipped"), "num_sequences": len(seqs), "lidar_scope": args.lidar_scope,
            "num_objects": sum(len(o) for _, o in seqs), "frames": args.frames, "sections": {},
-           "machine": machine_info()}  # the figures move by ~1 point between CPUs (float rounding over 20 frames)
+           "machine": machine_info()}  # figures move between hosts (session 27: up to 1 point on test, 3 on dev)
     sec = out["sections"]
     bar = tqdm(total=9, desc="evaluate --all", disable=quiet)
 

@@ -273,8 +273,8 @@ class SAM4DPredictor:
         default). Why: a small car coming closer grows by a few per cent of its size a frame, under
         a stride-4 cell, and the decoder keeps a small mask's size (test 1:65: the mask stays at
         70-100 pixels while the car grows to 230), while the guided filter moves a boundary a pixel
-        or two to where the colour changes; carried, that growth adds up frame by frame instead of
-        being lost in the next decode. Measured (session 27, semi mask,
+        or two to where the colour changes; carried, that growth could add up frame by frame
+        instead of being lost in the next decode. Measured (session 27, semi mask,
         image / LiDAR mIoU, off -> on): test (3 sequences) shipped 81.1 / 86.9 -> 81.3 / 90.3, a new
         run of the recipe 80.4 / 86.9 -> 81.5 / 89.0; but dev (12 sequences, the split options are
         chosen on) shipped 69.1 / 74.9 -> 69.1 / 73.9, the new run 68.9 / 75.6 -> 67.8 / 75.7. Not a
