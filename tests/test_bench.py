@@ -1,15 +1,20 @@
-"""bench/decoder_diagnostics.py on one sequence: its numbers obey their definitions; the machine the
-benchmarks record."""
+"""bench/decoder_diagnostics.py and bench/fingerprint.py on one sequence: their numbers obey their
+definitions; train_step's forecast; the machine the benchmarks record."""
 
 import importlib.util
 from pathlib import Path
 
 
-def test_decoder_diagnostics_by_definition(capsys):
-    path = Path(__file__).resolve().parents[1] / "bench" / "decoder_diagnostics.py"
-    spec = importlib.util.spec_from_file_location("decoder_diagnostics", path)
+def _bench_module(name: str):
+    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_decoder_diagnostics_by_definition(capsys):
+    mod = _bench_module("decoder_diagnostics")
     res = mod.main(["--sequences", "1", "--passes", "1"])
     c = res["stride4_ceiling"]
     assert 0 < c["stride_4"]["mean_iou"] < c["stride_2"]["mean_iou"] <= 1  # finer output, higher ceiling
@@ -30,10 +35,7 @@ def test_decoder_diagnostics_by_definition(capsys):
 
 
 def test_train_step_forecasts_the_recipe_from_its_step_times(capsys):
-    path = Path(__file__).resolve().parents[1] / "bench" / "train_step.py"
-    spec = importlib.util.spec_from_file_location("train_step", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _bench_module("train_step")
     res = mod.main(["--steps", "1", "--sequences", "1", "--decode-points", "0.5", "--no-recompute-heads",
                     "--freeze-encoders", "--stage-steps", "300", "220"])
     for name, steps in zip(mod.STAGES, (300, 220)):
@@ -58,14 +60,6 @@ def test_machine_info_says_what_a_timing_ran_on():
     assert info["cpu_count"] == os.cpu_count() and info["cpu"] and info["torch"].startswith("2.")
     assert info["torch_threads"] >= 1
     json.dumps(info)  # goes into the benchmarks' JSON as is
-
-
-def _bench_module(name: str):
-    path = Path(__file__).resolve().parents[1] / "bench" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_fingerprint_hashes_each_stage_and_tells_rounding_from_results(capsys):
