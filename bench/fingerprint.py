@@ -7,8 +7,8 @@ Why: the same code and weights gave the test split's semi mask row (3 sequences,
 split 72.2 / 77.9 against 69.1 / 74.9, with every Python package of the project at the same or a
 tested older version. Tracking 20 frames decides object scores, clusters and carries near their
 thresholds, so a difference in the last bits of any stage can move a figure. Compare this
-script's output with ``docs/fingerprint.json`` (written on the host that made ``docs/RESULTS.md``)
-to see which stage differs first:
+script's output with ``docs/fingerprint.json`` (written in session 27 on the AMD host; ``docs/RESULTS.md``
+was made on the other) to see which stage differs first:
 
 - ``data``: the generated sequence (test split, its first seed), per kind of array, over all frames:
   camera images, depths and instance maps; LiDAR points and labels; ego poses. The renderer casts
@@ -41,6 +41,7 @@ from data_synth import SceneConfig, generate_sequence
 from data_synth.splits import get_split
 from sam4d_lite import evaluate as E
 from sam4d_lite.mask_carry import image_flow
+from sam4d_lite.metrics import iou
 from sam4d_lite.model import FrameInput
 from sam4d_lite.utils import machine_info
 
@@ -87,7 +88,7 @@ def fingerprint(checkpoint: str | None = None, frames: int = 20, camera: str = "
                 mask = out[m][r].numpy() > 0
                 masks.append(mask)
                 if gt[m].any():
-                    ious.append(float((mask & gt[m]).sum() / (mask | gt[m]).sum()))
+                    ious.append(iou(mask, gt[m]))
     track = {"masks": digest(masks), "objects": len(objs), "mean_iou": round(float(np.mean(ious)), 6)}
     return {"sequence": f"test seed {split.seeds[0]}, {frames} frames", "data": data,
             "flow": digest([flow]), "encoders": enc, "tracking": track,
