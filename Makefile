@@ -10,6 +10,7 @@ STAMP   := $(VENV)/.installed
 help:
 	@echo "make demo      set up (first time) and run the main demo"
 	@echo "make test      set up (first time) and run the whole test suite"
+	@echo "make test-fast the suite without notebooks, browser apps, DDP and evaluate --all"
 	@echo "make bench     run the benchmarks (JSON on stdout)"
 	@echo "make install   only set up: system library, .venv, the project"
 
@@ -53,6 +54,11 @@ demo: $(STAMP)
 
 test: $(STAMP) browser
 	$(BIN)/python -m pytest tests
+
+# The suite without the notebooks, the browser apps, the DDP run and evaluate --all.
+test-fast: $(STAMP)
+	$(BIN)/python -m pytest tests --ignore=tests/test_notebooks.py --ignore=tests/test_apps.py \
+		-k "not ddp and not test_all_writes_every_table"
 
 bench: $(STAMP)
 	$(BIN)/python bench/synth.py

@@ -8,9 +8,9 @@ the truth, so the cost of that choice can be measured:
 1. the first ``--sequences`` sequences of the train split, with their true labels;
 2. the same sequences pseudo-labelled by the data engine (noisy-oracle VFM, steps 1-3);
 3. two models trained from scratch with the same recipe, seed and steps, one on each label set
-   (the single-frame recipe of the shipped model's first stage: clip length 1, up to 24 objects,
-   so that both learn within a few minutes; ``--labels pseudo`` applies the paper's masklet
-   filter of supp. C.1);
+   (stage 1 of the shipped checkpoint's recipe, ``train.RECIPES["lite-v2"]``, for ``--steps``
+   steps: single frames with up to 24 objects, so that both learn within a few minutes;
+   ``--labels pseudo`` applies the paper's masklet filter of supp. C.1);
 4. both evaluated on the test split against the *true* labels (Table 1's cross-modal prompts).
 
 The JSON gives the pseudo-labels' quality (the engine's report), both tables and the gap
@@ -64,7 +64,7 @@ def main(argv=None) -> dict:
     from data_synth.splits import split_seeds
     from sam4d_lite import evaluate as E
     from sam4d_lite.engine import EngineConfig, evaluate_engine, run_engine, write_output
-    from sam4d_lite.train import SimConfig, TrainConfig, train
+    from sam4d_lite.train import recipe_configs, train
 
     out = Path(a.out)
     truth_dir, pseudo_dir = out / "truth", out / "pseudo"
@@ -87,8 +87,7 @@ def main(argv=None) -> dict:
             for s in E.load_sequences(None, "test", a.frames, a.test_sequences, progress=False)]
     tables = {}
     for labels, data in (("truth", truth_dir), ("pseudo", pseudo_dir)):
-        tc = TrainConfig(steps=a.steps, lr=3e-3, pct_start=0.1, clip_len=1, curriculum=0.0, max_objects=24,
-                         seed=0, ckpt_every=25, sim=SimConfig())
+        tc = recipe_configs("lite-v2", [f"stage1.steps={a.steps}", "stage1.ckpt_every=25"])[0]
         run = out / f"train_{labels}"
         ckpt, _ = train(tc, run, data=str(data) if labels == "truth" else None, labels=labels,
                         pseudo_dir=str(data) if labels == "pseudo" else None, resume=True, rerun=False)

@@ -2,22 +2,17 @@
 
     python bench/fingerprint.py [--checkpoint CKPT] [--frames 20] > my_fingerprint.json
 
-Why: the same code and weights gave the test split's semi mask row (3 sequences, 18 objects)
-80.1 / 86.8 on one 2-core host and 81.1 / 86.9 on another (an AMD EPYC, session 27), and the dev
-split 72.2 / 77.9 against 69.1 / 74.9, with every Python package of the project at the same or a
-tested older version. Tracking 20 frames decides object scores, clusters and carries near their
-thresholds, so a difference in the last bits of any stage can move a figure. Compare this
-script's output with ``docs/fingerprint.json`` (written in session 27 on the AMD host; ``docs/RESULTS.md``
-was made on the other) to see which stage differs first:
+Why: the same code and weights can give figures a point apart on two machines. Tracking 20
+frames decides object scores near their thresholds, so a difference in the last bits of any
+stage can move a figure, and the renderer casts rays with open3d (Embree), whose kernels follow
+the CPU's instruction set. Run this script on both machines and compare the outputs to see which
+stage differs first:
 
 - ``data``: the generated sequence (test split, its first seed), per kind of array, over all frames:
-  camera images, depths and instance maps; LiDAR points and labels; ego poses. The renderer casts
-  rays with open3d (Embree), whose kernels follow the CPU's instruction set.
-- ``flow``: the mask carry's optical flow (OpenCV DIS) between the first two model images.
-- ``encoders``: the model's image features, LiDAR features and tokens of frame 0 at the side the
-  predictor runs it at.
-- ``tracking``: every returned mask of a semi-supervised run (first-frame true image and LiDAR
-  masks of the sequence's evaluated objects), thresholded, and its mean IoU.
+  camera images, depths and instance maps; LiDAR points and labels; ego poses.
+- ``encoders``: the model's image features, LiDAR features and tokens of frame 0.
+- ``tracking``: every returned mask of a semi-supervised run of the paper's predictor (first-frame
+  true image and LiDAR masks of the sequence's evaluated objects), thresholded, and its mean IoU.
 
 Each entry holds the first 16 hex digits of a SHA-256 over the arrays' exact bytes and, to tell a
 difference in the last bits from a difference in what was computed, the sum of their absolute
@@ -40,9 +35,8 @@ import torch
 from data_synth import SceneConfig, generate_sequence
 from data_synth.splits import get_split
 from sam4d_lite import evaluate as E
-from sam4d_lite.mask_carry import image_flow
 from sam4d_lite.metrics import iou
-from sam4d_lite.model import FrameInput
+from sam4d_lite.modeling.frame import FrameInput
 from sam4d_lite.utils import machine_info
 
 PACKAGES = ("torch", "numpy", "scipy", "open3d", "opencv-python-headless")
@@ -71,8 +65,7 @@ def fingerprint(checkpoint: str | None = None, frames: int = 20, camera: str = "
             "poses": digest([f.lidar_to_world for f in fr])}
     pred = E.build_predictor(checkpoint, "sam4d", "cpu")
     with torch.inference_mode():
-        f0, f1 = (pred.model.encode_frame(FrameInput.from_sequence(seq, t), image_size=pred.image_size) for t in (0, 1))
-        flow = image_flow(f0.gray, f1.gray)
+        f0 = pred.model.encode_frame(FrameInput.from_sequence(seq, 0), image_size=pred.image_size)
         enc = {"image": digest([f0.image.s4, *f0.tokens.values()]),
                "lidar": digest([t for t in f0.lidar.__dict__.values() if isinstance(t, torch.Tensor)])}
     seq_m = E.within_lidar_range(seq, pred.model.config.point_range)
@@ -91,7 +84,7 @@ def fingerprint(checkpoint: str | None = None, frames: int = 20, camera: str = "
                     ious.append(iou(mask, gt[m]))
     track = {"masks": digest(masks), "objects": len(objs), "mean_iou": round(float(np.mean(ious)), 6)}
     return {"sequence": f"test seed {split.seeds[0]}, {frames} frames", "data": data,
-            "flow": digest([flow]), "encoders": enc, "tracking": track,
+            "encoders": enc, "tracking": track,
             "packages": {p: metadata.version(p) for p in PACKAGES}, "machine": machine_info()}
 
 

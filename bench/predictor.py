@@ -1,9 +1,12 @@
-"""Predictor speed, printed as JSON (DESIGN.md targets: <= 40 ms per frame for one object,
-six objects <= 3x one, per-frame cost flat in sequence length; sparse conv vs dense conv3d).
+"""Predictor speed, printed as JSON (DESIGN.md targets: <= 40 ms per frame for one object at
+100 GFLOP/s, i.e. ms x GFLOP/s <= 4,000; six objects <= 3x one; per-frame cost flat in sequence
+length; sparse conv vs dense conv3d).
 
     python bench/predictor.py [--frames 210] [--checkpoint CKPT] [--threads 2]
 
-Per-frame times include the encoders (each frame is encoded once during propagation).
+Per-frame times include the encoders (each frame is encoded once during propagation). The
+machine's yardstick, fp32 matmul GFLOP/s, is measured in the same run, and the one-object time
+is split into where it goes (encoders, memory attention, decoder, memory encoder).
 """
 
 from __future__ import annotations
@@ -31,6 +34,41 @@ def propagate_times(predictor, seq, obj_ids_clicks):
     return np.array(times[1:])  # frame 0 was prompted (its result is reused)
 
 
+def matmul_gflops(n: int = 1024, reps: int = 10) -> float:
+    """fp32 matrix-product throughput of this machine at the bench's thread count."""
+    a, b = torch.randn(n, n), torch.randn(n, n)
+    a @ b
+    t = time.perf_counter()
+    for _ in range(reps):
+        a @ b
+    return 2 * n ** 3 * reps / (time.perf_counter() - t) / 1e9
+
+
+def stage_times(predictor, seq, obj_ids_clicks) -> dict:
+    """Median ms per tracked frame spent in each stage, for the objects given."""
+    model, spent = predictor.model, {}
+
+    def timed(name, fn):
+        def run(*args, **kwargs):
+            t = time.perf_counter()
+            out = fn(*args, **kwargs)
+            spent.setdefault(name, []).append(time.perf_counter() - t)
+            return out
+        return run
+
+    saved = {k: getattr(model, k) for k in ("encode_frame", "condition", "decode", "encode_memory")}
+    try:
+        for k, fn in saved.items():
+            setattr(model, k, timed(k, fn))
+        propagate_times(predictor, seq, obj_ids_clicks)
+    finally:
+        for k in saved:
+            delattr(model, k)  # the instance attributes go; the class's methods are back
+    names = {"encode_frame": "encoders", "condition": "memory_attention", "decode": "decoder",
+             "encode_memory": "memory_encoder"}
+    return {names[k]: round(float(np.median(v[1:] if len(v) > 1 else v)) * 1000, 1) for k, v in spent.items()}
+
+
 def clicks_for(seq, n):
     from sam4d_lite.cli import pick_click
 
@@ -41,8 +79,8 @@ def clicks_for(seq, n):
 
 
 def sparse_vs_dense(points, voxel_size=0.25, channels=16):
-    from sam4d_lite.geometry import voxelize
-    from sam4d_lite.sparse import SparseConv3d, SparseTensor
+    from sam4d_lite.modeling.geometry import voxelize
+    from sam4d_lite.modeling.sparse import SparseConv3d, SparseTensor
 
     rng = ((-40, 40), (-40, 40), (-3, 5))
     vox = voxelize(torch.as_tensor(points), voxel_size, rng)
@@ -79,7 +117,7 @@ def main():
     a = p.parse_args()
     torch.set_num_threads(a.threads)
     from data_synth import SceneConfig, generate_sequence
-    from sam4d_lite.model import SAM4DLite
+    from sam4d_lite.modeling.model import SAM4DLite
     from sam4d_lite.predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
 
     if a.checkpoint or DEFAULT_CHECKPOINT.is_file():
@@ -89,6 +127,7 @@ def main():
         predictor = SAM4DPredictor(SAM4DLite())
         which = "untrained lite"
     short = generate_sequence(SceneConfig(seed=11, num_frames=21))
+    gflops = matmul_gflops()
     one = propagate_times(predictor, short, clicks_for(short, 1))
     six = propagate_times(predictor, short, clicks_for(short, 6))
     long = generate_sequence(SceneConfig(seed=12, num_frames=a.frames))
@@ -100,7 +139,10 @@ def main():
         "threads": a.threads,
         "image": list(short.frames[0].images["FRONT"].shape[:2]),
         "points_per_frame": int(np.mean([len(f.points) for f in short.frames])),
+        "matmul_gflops": round(gflops, 1),
         "ms_per_frame_1_object": round(float(np.median(one) * 1000), 1),
+        "ms_x_gflops_1_object": round(float(np.median(one) * 1000) * gflops),
+        "ms_per_stage_1_object": stage_times(predictor, short, clicks_for(short, 1)),
         "ms_per_frame_6_objects": round(float(np.median(six) * 1000), 1),
         "ratio_6_to_1": round(float(np.median(six) / np.median(one)), 2),
         "ms_per_frame_near_frame_10": round(near10, 1),

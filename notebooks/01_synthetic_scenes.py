@@ -25,7 +25,7 @@ from data_synth.snapshot import save_snapshot
 from data_synth.view import log_sequence
 from sam4d_lite import notebook as nb
 from sam4d_lite.exercises import check
-from sam4d_lite.geometry import lift, project
+from sam4d_lite.modeling.geometry import lift, project
 
 args = nb.start("01_synthetic_scenes", __doc__)
 NUM_FRAMES = 3 if args.quick else 20
@@ -170,7 +170,7 @@ nb.image(snap, "figures/snapshot")
 
 # %% Exercise 1: projection. Complete `my_project`: LiDAR-frame points (N, 3) to pixels (N, 2) and
 # camera depths (N,). camera_to_lidar maps camera coordinates into the LiDAR frame, so you need its
-# inverse; then K, then divide by z. Checked against `sam4d_lite.geometry.project`.
+# inverse; then K, then divide by z. Checked against `sam4d_lite.modeling.geometry.project`.
 nb.section("exercises")
 
 

@@ -2,7 +2,7 @@
 
 SAM4D encodes each LiDAR scan with a MinkUNet built on TorchSparse (paper Sec. 4.2, supp. A):
 the scan becomes occupied voxels, and 3D convolutions run *only* on those. This kit writes the
-same thing in plain PyTorch (`sam4d_lite/sparse.py`, `sam4d_lite/lidar_encoder.py`); here we take
+same thing in plain PyTorch (`sam4d_lite/modeling/sparse.py`, `sam4d_lite/modeling/lidar_encoder.py`); here we take
 it apart: how points become voxels, how a kernel map finds each voxel's neighbours, and why the
 sparse convolution equals a dense `conv3d` read at the occupied voxels while costing a fraction.
 
@@ -23,9 +23,9 @@ import torch.nn.functional as F
 from data_synth import SceneConfig, generate_sequence
 from sam4d_lite import notebook as nb
 from sam4d_lite.exercises import check
-from sam4d_lite.geometry import voxelize
-from sam4d_lite.lidar_encoder import LidarEncoder
-from sam4d_lite.sparse import KernelMap, SparseConv3d, SparseTensor, kernel_offsets
+from sam4d_lite.modeling.geometry import voxelize
+from sam4d_lite.modeling.lidar_encoder import LidarEncoder
+from sam4d_lite.modeling.sparse import KernelMap, SparseConv3d, SparseTensor, kernel_offsets
 
 args = nb.start("02_lidar_encoder", __doc__)
 torch.manual_seed(0)
@@ -184,7 +184,7 @@ check("kernel_offsets", my_kernel_offsets)
 
 # %% Exercise 2: voxelization. Complete `my_voxelize(xyz, voxel_size, point_range)` returning
 # (coords (V, 3) unique voxel indices sorted lexicographically, point_to_voxel (N,) with -1 for
-# points outside the half-open range [lo, hi)). Checked against `sam4d_lite.geometry.voxelize`.
+# points outside the half-open range [lo, hi)). Checked against `sam4d_lite.modeling.geometry.voxelize`.
 
 
 def my_voxelize(xyz, voxel_size, point_range):

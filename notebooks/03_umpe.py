@@ -30,9 +30,9 @@ from data_synth.classes import CAR
 from data_synth.view import log_sequence
 from sam4d_lite import notebook as nb
 from sam4d_lite.exercises import check
-from sam4d_lite.geometry import lift, project
-from sam4d_lite.model import FrameInput, camera_to_model_pixels, scale_intrinsics
-from sam4d_lite.umpe import MLP3D, sine_encoding
+from sam4d_lite.modeling.geometry import lift, project
+from sam4d_lite.modeling.frame import FrameInput, camera_to_model_pixels, scale_intrinsics
+from sam4d_lite.modeling.umpe import MLP3D, sine_encoding
 
 args = nb.start("03_umpe", __doc__)
 predictor, trained = nb.load_predictor(args.checkpoint)
@@ -215,7 +215,7 @@ def my_sine_encoding(x, num_feats, temperature=10000.0):
 check("sine_encoding", my_sine_encoding)
 
 # %% Exercise 2: lifting (Eq. 2). Complete `my_lift(uv, depth, K, camera_to_lidar)`: pixels (N, 2)
-# with z-depths (N,) to LiDAR-frame points (N, 3). Checked against `sam4d_lite.geometry.lift`.
+# with z-depths (N,) to LiDAR-frame points (N, 3). Checked against `sam4d_lite.modeling.geometry.lift`.
 
 
 def my_lift(uv, depth, K, camera_to_lidar):

@@ -1,4 +1,4 @@
-"""04 · MCMA: the memory bank, ego-motion alignment, attention maps (paper Sec. 4.4, Eq. 6-9).
+"""04 · MCMA: the memory bank, ego-motion alignment, memory attention (paper Sec. 4.4, Eq. 6-9).
 
 Motion-aware Cross-modal Memory Attention conditions the current frame's tokens of each modality
 on itself (Eq. 6), on the other modality (Eq. 7) and on memory of earlier frames (Eq. 9). The
@@ -7,7 +7,10 @@ moved by the ego-motion T_{t<-t'} and re-encoded with UMPE (Eq. 8):
 
     M^{t<-t'} = M^{t'} + Phi(T_{t<-t'} x),      T_{t<-t'} = inv(L_t) L_t'   (L = lidar_to_world)
 
-so that a parked car remembered 10 m ahead is looked for where it is *now*, 10 m closer.
+so that a parked car remembered 10 m ahead is looked for where it is *now*, 10 m closer. In the
+predictor (the paper's, as SAM2's video predictor) a tracked frame has no prompt at all: the
+decoder reads the object from the memory-conditioned tokens alone, so whatever it finds, memory
+attention brought it there. This notebook opens that attention up on a tracked frame.
 
     python notebooks/04_mcma.py [--quick] [--checkpoint CKPT] [--save F | --serve | --connect]
 
@@ -15,66 +18,81 @@ With no Rerun flag the recording goes to out/notebooks/04_mcma.rrd (headless mac
 with `rerun out/notebooks/04_mcma.rrd`.
 """
 
-# %% Setup: a scene, the model, one click on a car, propagation (as in the tour).
+# %% Setup: a scene, the model, a parked car given by its true masks on frame 0 (the semi-supervised
+# protocol of Table 2), then propagation. The encoders' output of a frame does not depend on the
+# memory, so every run below shares one feature cache (`state.features`) and only memory differs.
 import numpy as np
 import rerun as rr
 import torch
+import torch.nn.functional as F
 from scipy.spatial import cKDTree
 
 from data_synth import SceneConfig, generate_sequence
 from data_synth.view import log_sequence
 from sam4d_lite import notebook as nb
-from sam4d_lite.cli import choose_car, pick_click
+from sam4d_lite.cli import choose_car
+from sam4d_lite.evaluate import GROUND_CLASSES
 from sam4d_lite.exercises import check
-from sam4d_lite.geometry import relative_pose
-from sam4d_lite.mask_carry import mask_width
-from sam4d_lite.mcma import align_memory
+from sam4d_lite.modeling.geometry import relative_pose
+from sam4d_lite.modeling.mcma import align_memory
+from sam4d_lite.modeling.memory import MemoryBank
 from sam4d_lite.metrics import iou
 from sam4d_lite.predictor import SAM4DPredictor
-from sam4d_lite.viz import log_masks, save_strip
+from sam4d_lite.projection import ego_sources
+from sam4d_lite.viz import log_masks, overlay_masks, save_strip
 
 args = nb.start("04_mcma", __doc__)
 torch.set_grad_enabled(False)  # we only look: the predictor's cached features are inference tensors
 NUM_FRAMES = 6 if args.quick else 20
+T_LAST = NUM_FRAMES - 1
 predictor, trained = nb.load_predictor(args.checkpoint)
 model = predictor.model
-seq = generate_sequence(SceneConfig(seed=3000, num_frames=NUM_FRAMES))
+seq = generate_sequence(SceneConfig(seed=3001, num_frames=NUM_FRAMES))
 log_sequence(seq, instances=False)
-fr0 = seq.frames[0]
-parked = [
-    i.id
-    for i in seq.instances
-    if seq.class_name(i.class_id) == "car"
-    and not i.dynamic
-    and (fr0.instance_maps["FRONT"] == i.id).sum() >= 150
-    and (fr0.point_instance == i.id).sum() >= 30
-]
-# A parked car: its motion in the LiDAR frame is the ego's motion only, which Eq. 8 undoes.
-car = (
-    max(parked, key=lambda i: (fr0.instance_maps["FRONT"] == i).sum()) if parked else choose_car(seq, "FRONT")
-)
-u, v = pick_click(fr0.instance_maps["FRONT"], car)
+fr0, fr_t = seq.frames[0], seq.frames[T_LAST]
 
 
-def track(use_ego_motion: bool):
-    """Click on the car in frame 0, propagate; returns the state and per-frame LiDAR IoU."""
+def seen(i: int) -> bool:
+    """Seen by both sensors on frame 0 and by the camera on the last frame."""
+    return ((fr0.instance_maps["FRONT"] == i).sum() >= 150 and (fr0.point_instance == i).sum() >= 30
+            and (fr_t.instance_maps["FRONT"] == i).sum() >= 150)
+
+
+cars = [i for i in seq.instances if seq.class_name(i.class_id) == "car" and seen(i.id)]
+# A parked car if there is one: its motion in the LiDAR frame is the ego's motion only, which Eq. 8 undoes.
+cars = [i for i in cars if not i.dynamic] or cars
+car = max((i.id for i in cars), key=lambda i: (fr0.instance_maps["FRONT"] == i).sum()) if cars else choose_car(seq, "FRONT")
+features = predictor.init_state(seq, cache_size=NUM_FRAMES).features  # shared by every run
+
+
+def track(pred: SAM4DPredictor, use_ego_motion: bool = True, log: bool = False):
+    """Give the car's true frame-0 masks, propagate; returns the state and, per tracked frame t,
+    (image IoU, LiDAR IoU, an image mask found, a LiDAR mask found)."""
     model.config.use_ego_motion = use_ego_motion  # read by model.memory_tokens at every step
-    state = predictor.init_state(seq)
-    predictor.add_new_points_or_box(state, 0, car, points=[[u, v]], labels=[1])
+    state = pred.init_state(seq, cache_size=NUM_FRAMES)
+    state.features = features
+    pred.add_new_mask(state, 0, car, fr0.instance_maps["FRONT"] == car, modality="img")
+    pred.add_new_mask(state, 0, car, fr0.point_instance == car, modality="pts")
     ious = {}
-    for t, ids, logits in predictor.propagate_in_video(state):
-        ious[t] = (
-            iou(logits["img"][0].numpy() > 0, seq.frames[t].instance_maps["FRONT"] == car),
-            iou(logits["pts"][0].numpy() > 0, seq.frames[t].point_instance == car),
-        )
-        if use_ego_motion:
+    for t, ids, logits in pred.propagate_in_video(state):
+        if t > 0:
+            m_img, m_pts = logits["img"][0].numpy() > 0, logits["pts"][0].numpy() > 0
+            ious[t] = (
+                iou(m_img, seq.frames[t].instance_maps["FRONT"] == car),
+                iou(m_pts, seq.frames[t].point_instance == car),
+                bool(m_img.any()),
+                bool(m_pts.any()),
+            )
+        if log:
             log_masks(rr, seq, t, "FRONT", ids, (logits["img"] > 0).numpy(), (logits["pts"] > 0).numpy())
     model.config.use_ego_motion = True
     return state, ious
 
 
-state, ious_ego = track(True)
-T_LAST = NUM_FRAMES - 1
+state, ious_full = track(predictor, log=True)
+obj = state.objects[car]
+print(f"{'moving' if seq.instance(car).dynamic else 'parked'} car {car}: {(fr0.instance_maps['FRONT'] == car).sum()} "
+      f"pixels, {(fr0.point_instance == car).sum()} LiDAR points on frame 0; tracked over frames 1-{T_LAST}")
 
 # %% The memory bank. Per object, SAM4D keeps two FIFO queues: up to M prompted frames and the N
 # most recent unprompted ones (Sec. 4.2). Each entry holds the memory encoder's features for every
@@ -83,12 +101,12 @@ T_LAST = NUM_FRAMES - 1
 # pointer per modality. Memory attention is where a CPU budget goes: the token count below is what
 # every current token attends to.
 nb.section("the memory bank")
-obj = state.objects[car]
 print(
     f"M = {obj.bank.max_prompted} prompted, N = {obj.bank.max_unprompted} unprompted; the bank holds frames "
     f"{sorted(obj.bank.entries)}"
 )
-selected = obj.bank.select(T_LAST)
+selected = obj.bank.select(T_LAST)  # what frame T_LAST attended to
+n_ptr = model.config.d_model // model.config.mem_dim  # pointer tokens per entry
 nb.print_table(
     [
         {
@@ -97,7 +115,7 @@ nb.print_table(
             "image tokens": e.feats["img"].shape[0],
             "LiDAR tokens": e.feats["pts"].shape[0],
             "mem_dim": e.feats["img"].shape[1],
-            "pointer width": e.obj_ptr["img"].shape[0],
+            "pointer tokens": n_ptr,
         }
         for e in selected
     ]
@@ -106,9 +124,8 @@ frame_t = predictor.frame_features(state, T_LAST)
 mem = model.memory_tokens(frame_t, [selected])
 for m, mm in mem.items():
     print(
-        f"memory of {m}: {mm.num_tokens} tokens (spatial tokens of {len(selected)} frames + "
-        f"{model.config.d_model // model.config.mem_dim} pointer tokens per frame); "
-        f"{frame_t.tokens[m].shape[1]} current tokens attend to them"
+        f"memory of {m}: {mm.num_tokens} tokens (spatial tokens of {len(selected)} frames + {n_ptr} pointer "
+        f"tokens per frame); {frame_t.tokens[m].shape[1]} current tokens attend to them"
     )
 
 # %% Ego-motion alignment (Eq. 8). Everything static in the world - poles, trees, parked cars - moves
@@ -121,7 +138,6 @@ for m, mm in mem.items():
 nb.section("ego-motion alignment")
 e0 = obj.bank.entries[0]
 T = relative_pose(frame_t.lidar_to_world, e0.lidar_to_world).numpy()
-fr_t = seq.frames[T_LAST]
 static_ids = [
     i.id
     for i in seq.instances
@@ -132,6 +148,7 @@ pairs = [(a, b) for a, b in pairs if len(a) >= 20 and len(b) >= 20]
 c0 = torch.from_numpy(np.stack([a.mean(0) for a, _ in pairs]))
 ct = np.stack([b.mean(0) for _, b in pairs])
 rows = []
+rr.set_time("frame", sequence=T_LAST)
 for ego in (False, True):
     moved = align_memory(c0, T, use_ego_motion=ego).numpy()
     err = np.linalg.norm(moved - ct, axis=1)
@@ -143,7 +160,6 @@ for ego in (False, True):
             "largest (m)": float(err.max()),
         }
     )
-    rr.set_time("frame", sequence=T_LAST)
     rr.log(
         f"world/ego/memory_frame0_{'aligned' if ego else 'raw'}",
         rr.Points3D(
@@ -152,140 +168,222 @@ for ego in (False, True):
             colors=[80, 220, 120] if ego else [230, 70, 70],
         ),
     )
-cur_xyz = frame_t.geometry["pts"].xyz
-tree = cKDTree(cur_xyz.numpy())
-rr.log("world/ego/current_tokens", rr.Points3D(cur_xyz.numpy(), radii=0.25, colors=[240, 240, 240]))
+rr.log("world/ego/current_tokens", rr.Points3D(frame_t.geometry["pts"].xyz.numpy(), radii=0.25, colors=[240, 240, 240]))
 nb.print_table(rows)
-car_t = fr_t.points[fr_t.point_instance == car]
 print(
     f"the ego moved {np.linalg.norm(T[:3, 3]):.1f} m and turned {np.degrees(np.arctan2(T[1, 0], T[0, 0])):.2f} deg "
     f"between frame 0 and frame {T_LAST}"
 )
 
-# %% Attention maps. Memory attention is scaled dot-product attention (Eq. 9): queries from the
-# current tokens, keys = W_k M + Phi(T x) + a temporal encoding, values = W_v M. We hook the first
-# layer's memory attention and recompute its weights: how much of each current token's attention
-# goes to each memory frame (and to the object pointers), and, for the current LiDAR token at the
-# car, which memory LiDAR tokens it looks at (logged in Rerun at their aligned positions).
-nb.section("attention maps")
-captured = {}
+# %% The same in the image. An image token is stored with its pixel's ray lifted at the depth bins;
+# Eq. 8 moves those 3D points. For one pixel with a known depth that is: lift it (Eq. 2), move it
+# by the ego-motion, project it again (`projection.ego_sources`, Exercise 3). The pixels of frame t
+# that show a static thing (parked cars, poles, trees, buildings; not the road), at their true
+# depths, are sent back to frame 0: moved, they land on the same thing there; left where they are,
+# fewer do (the nearer the thing, the more it has moved in the image).
+cam = seq.cameras["FRONT"]
+ground = {c.id for c in seq.classes if c.name in GROUND_CLASSES}
+static = [i.id for i in seq.instances if not i.dynamic and i.class_id not in ground]
+inst_t = fr_t.instance_maps["FRONT"]
+vs, us = np.nonzero(np.isin(inst_t, static) & (fr_t.depths["FRONT"] > 0))
+uv_t = np.stack([us, vs], 1).astype(np.float64)
+src = ego_sources(torch.from_numpy(uv_t), torch.from_numpy(fr_t.depths["FRONT"][vs, us].astype(np.float64)), cam.K,
+                  cam.camera_to_lidar, relative_pose(fr0.lidar_to_world, fr_t.lidar_to_world)).numpy()
 
 
-def capture(m):
-    def hook(module, args_, kwargs):
-        q, k = module.q_proj(args_[0]), module.k_proj(args_[1]) + kwargs["k_pos"]
-        H = module.num_heads
-        qh, kh = q.unflatten(-1, (H, -1)).transpose(1, 2), k.unflatten(-1, (H, -1)).transpose(1, 2)
-        w = torch.softmax(qh @ kh.transpose(-1, -2) / qh.shape[-1] ** 0.5, dim=-1)  # (B, H, L, S)
-        captured[m] = w.mean(1)[0]  # average over heads, object 0: (L, S)
-
-    return hook
+def same_thing_at_frame0(uv: np.ndarray) -> float:
+    """The share of frame-t pixels whose position ``uv`` (P, 2) in frame 0's image shows the same instance."""
+    u, v = np.floor(uv[:, 0] + 0.5).astype(int), np.floor(uv[:, 1] + 0.5).astype(int)
+    ok = (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    hit = np.zeros(len(uv), bool)
+    hit[ok] = fr0.instance_maps["FRONT"][v[ok], u[ok]] == inst_t[vs[ok], us[ok]]
+    return float(hit.mean()) if len(uv) else float("nan")
 
 
-handles = [
-    model.mcma.layers[0][m].mem_attn.register_forward_pre_hook(capture(m), with_kwargs=True)
-    for m in model.modalities
-]
-model.track_step(frame_t, [None], [selected])
-for hd in handles:
-    hd.remove()
+nb.print_table([{f"{len(us)} static pixels of frame {T_LAST}": "where they are",
+                 "same thing in frame 0 %": 100 * same_thing_at_frame0(uv_t)},
+                {f"{len(us)} static pixels of frame {T_LAST}": "moved by ego_sources",
+                 "same thing in frame 0 %": 100 * same_thing_at_frame0(src)}], fmt=".1f")
+
+# %% Memory attention, opened up. Eq. 9 is scaled dot-product attention: the query of a current token
+# is W_q x + P_t (its UMPE added after the projection), the key of a memory token W_k M + Phi(T x')
+# + a temporal encoding, the value W_v M. `ModalityBlock.attend_memory` calls `Attention` with those
+# pieces; a forward pre-hook on each layer's `mem_attn` receives them, and we recompute the weights
+# softmax(q k^T / sqrt(d)) per head from the module's own projections (and check them against the
+# module's output). Then: of the attention of the current tokens *on the car*, how much lands on the
+# memory tokens *inside the car's stored masks* (what the memory encoder was given on each frame),
+# against the share of the memory those tokens are (what uniform attention would give). The same
+# weights with Eq. 8 switched off (`use_ego_motion=False`) see the memory where it was recorded.
+nb.section("memory attention on a tracked frame")
+
+
+def attention(frame, entries, use_ego_motion: bool) -> dict:
+    """{(layer, modality): (L current, S memory) weights, averaged over heads} of one object's memory
+    attention on ``frame``, and the largest difference between the recomputed and the module's output."""
+    weights, err = {}, []
+
+    def hooks(key):
+        def pre(module, a, kw):
+            q = module.q_proj(a[0]) + kw["q_pos"]
+            k = module.k_proj(a[1]) + kw["k_pos"]
+            v = module.v_proj(a[2])
+            H = module.num_heads
+            qh, kh, vh = (x[0].unflatten(-1, (H, -1)).transpose(0, 1) for x in (q, k, v))  # (H, n, d)
+            w = torch.softmax(qh @ kh.transpose(-1, -2) / qh.shape[-1] ** 0.5, dim=-1)  # (H, L, S)
+            weights[key] = w.mean(0)
+            module._recomputed = module.out_proj((w @ vh).transpose(0, 1).flatten(1))
+
+        def post(module, a, kw, out):
+            err.append(float((out[0] - module._recomputed).abs().max()))
+
+        return pre, post
+
+    handles = []
+    for li, layer in enumerate(model.mcma.layers):
+        for m in model.modalities:
+            pre, post = hooks((li, m))
+            handles += [layer[m].mem_attn.register_forward_pre_hook(pre, with_kwargs=True),
+                        layer[m].mem_attn.register_forward_hook(post, with_kwargs=True)]
+    model.config.use_ego_motion = use_ego_motion
+    try:
+        model.condition(frame, [entries])
+    finally:
+        model.config.use_ego_motion = True
+        for h in handles:
+            h.remove()
+    return weights, max(err)
+
+
+def token_cover(m: str, probs: torch.Tensor, frame) -> torch.Tensor:
+    """How much of each stride-16 token of modality m a mask covers, in [0, 1]: image probabilities
+    (any resolution) area-averaged onto the token grid; per-point probabilities averaged over the
+    points of each LiDAR token."""
+    if m == "img":
+        h, w = frame.image.s16.shape[-2:]
+        return F.adaptive_avg_pool2d(probs.float()[None, None], (h, w)).flatten()
+    rows = frame.lidar.point_to_s16
+    ok = rows >= 0
+    n = frame.lidar.s16.feats.shape[0]
+    total = torch.zeros(n).index_add_(0, rows[ok], probs.float()[ok])
+    return total / torch.zeros(n).index_add_(0, rows[ok], torch.ones(int(ok.sum()))).clamp(min=1)
+
+
+def stored_cover(m: str) -> torch.Tensor:
+    """Over the memory tokens of modality m (every selected entry's spatial tokens, then the pointer
+    tokens): how much of each the car's stored mask covers (pointers: 0)."""
+    parts = [token_cover(m, torch.sigmoid(obj.results[e.frame_idx].logits[m].float()),
+                         predictor.frame_features(state, e.frame_idx)) for e in selected]
+    return torch.cat(parts + [torch.zeros(n_ptr * len(selected))])
+
+
+truth_t = {"img": torch.from_numpy(fr_t.instance_maps["FRONT"] == car), "pts": torch.from_numpy(fr_t.point_instance == car)}
+query_cover = {m: token_cover(m, truth_t[m], frame_t) for m in model.modalities}
+mem_cover = {m: stored_cover(m) for m in model.modalities}
+runs = {ego: attention(frame_t, selected, ego) for ego in (True, False)}
+print(f"recomputed weights reproduce the module's output to {max(e for _, e in runs.values()):.1e}")
 rows = []
-for m, w in captured.items():
-    sizes = [e.feats[m].shape[0] for e in selected]
-    n_ptr = model.config.d_model // model.config.mem_dim * len(selected)
-    bounds = np.cumsum([0, *sizes])
-    row = {"modality": m}
-    for e, a, b in zip(selected, bounds[:-1], bounds[1:]):
-        row[f"frame {e.frame_idx}{'*' if e.is_prompted else ''}"] = float(w[:, a:b].sum(1).mean())
-    row["pointers"] = float(w[:, bounds[-1] : bounds[-1] + n_ptr].sum(1).mean())
-    rows.append(row)
-print("mean attention mass per memory frame (* = prompted), first MCMA layer:")
+for ego in (True, False):
+    for (layer, m), w in runs[ego][0].items():
+        c, qc = mem_cover[m], query_cover[m]
+        on_car = float(((qc[:, None] * w).sum(0) / qc.sum().clamp(min=1e-6)) @ c)  # the car's queries, on average
+        off_car = float((((1 - qc)[:, None] * w).sum(0) / (1 - qc).sum().clamp(min=1e-6)) @ c)
+        rows.append({"Eq. 8": "on" if ego else "off", "modality": m, "layer": layer,
+                     "memory held by the car %": 100 * float(c.mean()),
+                     "car queries -> car memory %": 100 * on_car,
+                     "other queries -> car memory %": 100 * off_car,
+                     "car queries / uniform": on_car / max(float(c.mean()), 1e-12)})
 nb.print_table(rows, fmt=".2f")
-w_pts = captured["pts"]
-car_tok = int(tree.query(car_t.mean(0))[1])
-recent = selected[-1] if not selected[-1].is_prompted else selected[0]
-a = sum(e.feats["pts"].shape[0] for e in selected[: selected.index(recent)])
-att = w_pts[car_tok, a : a + recent.feats["pts"].shape[0]]
-pos = align_memory(
-    recent.geometry["pts"].xyz, relative_pose(frame_t.lidar_to_world, recent.lidar_to_world), True
-)
-heat = (255 * (att / att.max()).numpy()[:, None] * np.array([1.0, 0.6, 0.1])).astype(np.uint8)
-rr.log("world/ego/attention_of_car_token", rr.Points3D(pos.numpy(), radii=0.6, colors=heat))
-top = pos[att.argmax()].numpy()
-print(
-    f"the current LiDAR token at the car looks hardest at a memory token of frame {recent.frame_idx} that sits "
-    f"{np.linalg.norm(top - car_t.mean(0)):.1f} m from the car (after alignment)"
-)
+print("read a row: uniform attention puts 'memory held by the car %' of each query's mass on the car's stored\n"
+      "tokens (ratio 1); a memory that tracks puts more there from the car's own queries than from the others")
 
-# %% With and without ego-motion, end to end. The same weights, tracking the same click, with Eq. 8's
-# transform switched off (the "w/o ego-motion" row of Table 6; evaluate.py's --variant no-ego does
-# this at scale). On a short clip at 8 m/s the memory is only a few metres off, so expect small
-# differences here; over longer gaps (prompted frames far in the past) they grow.
-nb.section("tracking with and without ego-motion")
-_, ious_no = track(False)
+# %% The attention maps as pictures. For each memory frame, the first layer's attention of the car's
+# current image tokens over that frame's image tokens, as a heat map on that frame's camera image
+# (bright = looked at; one scale for all frames of a row), the car's stored mask outlined; the first
+# row with Eq. 8, the second without. In Rerun: `attention/...` images, and the LiDAR's attention
+# (the current car token over frame 0's LiDAR tokens, at their aligned positions) in the 3D view.
+h16, w16 = frame_t.image.s16.shape[-2:]
+sizes = [e.feats["img"].shape[0] for e in selected]
+bounds = np.cumsum([0, *sizes])
+tiles, labels = [], []
+for ego in (True, False):
+    w = runs[ego][0][(0, "img")]
+    a = ((query_cover["img"][:, None] * w).sum(0) / query_cover["img"].sum().clamp(min=1e-6)).numpy()
+    top = max(a[: bounds[-1]].max(), 1e-12)
+    for e, lo, hi in zip(selected, bounds[:-1], bounds[1:]):
+        heat = torch.from_numpy(a[lo:hi].reshape(h16, w16) / top)[None, None].float()
+        heat = F.interpolate(heat, size=(cam.height, cam.width), mode="nearest")[0, 0].numpy()
+        img = seq.frames[e.frame_idx].images["FRONT"].astype(np.float32)
+        tile = (0.35 * img + 0.65 * heat[..., None] * np.array([255.0, 200.0, 40.0])).clip(0, 255).astype(np.uint8)
+        stored = torch.sigmoid(obj.results[e.frame_idx].logits["img"].float())[None, None]
+        stored = F.interpolate(stored, size=(cam.height, cam.width), mode="bilinear")[0, 0].numpy() > 0.5
+        tile = overlay_masks(tile, np.zeros((0, *stored.shape), bool), gt=stored[None])
+        tag = "eq8_on" if ego else "eq8_off"
+        rr.log(f"attention/{tag}/frame_{e.frame_idx}", rr.Image(tile), static=True)
+        tiles.append(tile)
+        labels.append(f"{'Eq. 8' if ego else 'no Eq. 8'}: frame {e.frame_idx}{'*' if e.is_prompted else ''}")
+strip = nb.out_path("memory_attention.png")
+save_strip(strip, tiles, ncols=len(selected), labels=labels)
+nb.image(strip, "figures/memory_attention")
+print("(* = prompted frame)")
+
+tree = cKDTree(frame_t.geometry["pts"].xyz.numpy())
+car_tok = int(tree.query(fr_t.points[fr_t.point_instance == car].mean(0))[1])
+k0 = next(i for i, e in enumerate(selected) if e.frame_idx == 0)
+lo = sum(e.feats["pts"].shape[0] for e in selected[:k0])
+att = runs[True][0][(0, "pts")][car_tok, lo: lo + e0.feats["pts"].shape[0]]
+pos = align_memory(e0.geometry["pts"].xyz, T, True)
+heat = (255 * (att / att.max().clamp(min=1e-12)).numpy()[:, None] * np.array([1.0, 0.6, 0.1])).astype(np.uint8)
+rr.set_time("frame", sequence=T_LAST)
+rr.log("world/ego/attention_of_car_token", rr.Points3D(pos.numpy(), radii=0.6, colors=heat))
+top = pos[int(att.argmax())].numpy()
+print(f"the current LiDAR token at the car looks hardest at a frame-0 memory token "
+      f"{np.linalg.norm(top - fr_t.points[fr_t.point_instance == car].mean(0)):.1f} m from the car (after alignment)")
+
+# %% Ablations: what the memory is worth. The same weights, the same frame-0 masks, tracked with
+# (a) the full memory (N + M frames), (b) an empty bank (no memory at all: tracked frames see only
+# `no_mem_embed`), (c) a bank of only the prompted frame, (d) the full memory with Eq. 8 switched
+# off (the "w/o ego-motion" row of Table 6; `evaluate --variant no-ego` does this at scale). A bank
+# rule is a `MemoryBank` subclass passed as `bank_cls` (notebook 09). The figures are mean IoU over
+# the tracked frames 1..T of this one car: what the checkpoint you run does, not a benchmark.
+nb.section("ablations: tracked-frame IoU")
+
+
+class EmptyBank(MemoryBank):
+    """Stores everything, attends to nothing."""
+
+    def select(self, frame_idx, reverse=False):
+        return []
+
+
+class PromptedOnlyBank(MemoryBank):
+    """Attends to the prompted frames only."""
+
+    def select(self, frame_idx, reverse=False):
+        return [e for e in super().select(frame_idx, reverse) if e.is_prompted]
+
+
+variants = {
+    "full memory (N + M)": ious_full,
+    "empty bank": track(SAM4DPredictor(model, device=predictor.device, bank_cls=EmptyBank))[1],
+    "prompted frame only": track(SAM4DPredictor(model, device=predictor.device, bank_cls=PromptedOnlyBank))[1],
+    "full memory, no Eq. 8": track(predictor, use_ego_motion=False)[1],
+}
 nb.print_table(
     [
         {
-            "frame": t,
-            "LiDAR IoU % (ego)": 100 * ious_ego[t][1],
-            "LiDAR IoU % (no ego)": 100 * ious_no[t][1],
-            "image IoU % (ego)": 100 * ious_ego[t][0],
-            "image IoU % (no ego)": 100 * ious_no[t][0],
+            "memory": name,
+            "image IoU %": 100 * np.mean([v[0] for v in ious.values()]),
+            "LiDAR IoU %": 100 * np.mean([v[1] for v in ious.values()]),
+            f"image IoU % @ {T_LAST}": 100 * ious[T_LAST][0],
+            f"LiDAR IoU % @ {T_LAST}": 100 * ious[T_LAST][1],
+            "frames found (image, LiDAR)": f"{sum(v[2] for v in ious.values())}, {sum(v[3] for v in ious.values())}",
         }
-        for t in sorted(ious_ego)
+        for name, ious in variants.items()
     ],
     fmt=".1f",
 )
 if not trained:
-    print("(untrained model: the IoUs are meaningless; the geometry above is not)")
-
-# %% A still post, kept by the geometry. The decoder works at stride 4 of the model image, so a post
-# two or three pixels wide is a column of cells that it thins away within a few frames (on dev, the
-# decoder alone follows posts at 0.22 image IoU, cars at 0.74). A still object given an image mask
-# needs nothing learned to be followed: the ego-motion says where it went. The predictor moves the
-# given mask by the ego-motion at the camera's resolution (a plane at the median depth of the LiDAR
-# points the mask shows), clears what a LiDAR point in front hides, and adds it to the returned
-# mask; a post returns it alone (SAM4DPredictor(still_geometry=True), the default; mask_carry.still_mask).
-# What it tracks, carries and remembers stays the decoder's. A test-split scene with a lamp post:
-nb.section("a still post: the decoder alone and the given mask moved by the ego-motion")
-post_seq = generate_sequence(SceneConfig(seed=3002, num_frames=NUM_FRAMES))
-p0 = post_seq.frames[0]
-posts = [i.id for i in post_seq.instances if post_seq.class_name(i.class_id) == "pole" and not i.dynamic
-         and (p0.instance_maps["FRONT"] == i.id).sum() >= 100 and (p0.point_instance == i.id).sum() >= 10]
-post = max(posts, key=lambda i: (p0.instance_maps["FRONT"] == i).sum())
-given = p0.instance_maps["FRONT"] == post
-print(f"post {post}: {given.sum()} pixels, {mask_width(given):.0f} px wide, "
-      f"{(p0.point_instance == post).sum()} LiDAR points on frame 0; prompted by its image mask alone")
-runs = {}
-for name, pred in (("decoder alone", SAM4DPredictor(model, device=predictor.device, still_geometry=False)),
-                   ("still_geometry", predictor)):
-    st = pred.init_state(post_seq)
-    pred.add_new_mask(st, 0, post, given)
-    runs[name] = {t: logits["img"][0].numpy() > 0 for t, _, logits in pred.propagate_in_video(st)}
-truth_post = {t: post_seq.frames[t].instance_maps["FRONT"] == post for t in runs["decoder alone"]}
-nb.print_table([{"frame": t, **{f"{n}: image IoU %": 100 * iou(runs[n][t], truth_post[t]) for n in runs}}
-                for t in sorted(truth_post)], fmt=".1f")
-ys, xs = np.nonzero(truth_post[T_LAST] | given)
-y0, y1 = max(0, ys.min() - 12), min(given.shape[0], ys.max() + 13)
-x0, x1 = max(0, xs.min() - 24), min(given.shape[1], xs.max() + 25)
-
-
-def hits(image, pred, gt):
-    """The image with the mask's hits yellow, its extra pixels red and what it missed green."""
-    out = image.copy()
-    out[pred & gt], out[pred & ~gt], out[gt & ~pred] = (255, 230, 0), (230, 30, 30), (40, 220, 60)
-    return out
-
-
-tiles = [hits(post_seq.frames[T_LAST].images["FRONT"], runs[n][T_LAST], truth_post[T_LAST])[y0:y1, x0:x1]
-         .repeat(3, 0).repeat(3, 1) for n in runs]
-strip = nb.out_path("still_post.png")
-save_strip(strip, tiles, ncols=2, labels=[f"{n}, frame {T_LAST}" for n in runs])
-print("in the figure: yellow the mask's hits, red its extra pixels, green what it missed. The decoder keeps the\n"
-      "part of the post the LiDAR's beams cover; the moved mask keeps all of it, a pixel off at one side: a binary\n"
-      "mask warped by the ego-motion lands up to a pixel from where the post's pixel centres fall, which on a post\n"
-      "2-3 pixels wide is what its IoU loses")
-nb.image(strip, "figures/still_post")
+    print("(untrained model: the IoUs and attention shares are meaningless; the geometry above is not)")
 
 # %% Exercise 1: the ego-motion. Complete `my_relative_pose(L_t, L_src)`: the 4x4 transform that
 # maps points of LiDAR frame src into LiDAR frame t, given both ego poses (lidar_to_world).
@@ -308,12 +406,12 @@ def my_align_memory(xyz, T_t_from_src):
 
 check("align_memory", my_align_memory)
 
-# %% Exercise 3: where a still pixel was. The mask carry can move a still object's image mask by the
-# ego-motion instead of the optical flow (`SAM4DConfig(carry_warp="still")`, `mask_carry.py`).
-# Complete `my_ego_sources(uv, depth, K, camera_to_lidar, T_prev_from_t)`: current-image pixels
-# (N, 2) at camera z-depths (N,) that show something standing still -> their pixels (N, 2) in the
-# previous image. Lift them (Eq. 2), move them by the ego-motion T_prev_from_t (4, 4, current LiDAR
-# frame -> previous one), project them again (the camera moved with the car: same K and extrinsics).
+# %% Exercise 3: where a still pixel was (Eq. 8 for one pixel, as in the image cell above). Complete
+# `my_ego_sources(uv, depth, K, camera_to_lidar, T_prev_from_t)`: current-image pixels (N, 2) at
+# camera z-depths (N,) that show something standing still -> their pixels (N, 2) in the previous
+# image. Lift them (Eq. 2), move them by the ego-motion T_prev_from_t (4, 4, current LiDAR frame ->
+# previous one), project them again (the camera moved with the car: same K and extrinsics).
+# Checked against `sam4d_lite.projection.ego_sources`.
 
 
 def my_ego_sources(uv, depth, K, camera_to_lidar, T_prev_from_t):
@@ -321,41 +419,5 @@ def my_ego_sources(uv, depth, K, camera_to_lidar, T_prev_from_t):
 
 
 check("ego_sources", my_ego_sources)
-
-# %% Exercise 4: the points a mask shows. still_geometry needs an object's LiDAR points on its
-# prompted frame; given only its image mask, they are the points that mask shows. Complete
-# `my_mask_points(mask, points, K, camera_to_lidar)`: the points (N, 3) whose projections (nearest
-# pixel, `geometry.project`) fall inside the (H, W) mask and in front of the camera (z > 0.1), within
-# the depth window [z_near - 0.5, z_near + 4] m, z_near the 0.1 quantile of those points' depths
-# (the wall behind a loose mask's edge projects into it too); none when fewer than 3 fall inside.
-
-
-def my_mask_points(mask, points, K, camera_to_lidar):
-    raise NotImplementedError
-
-
-check("mask_points", my_mask_points)
-
-# %% Exercise 5: a bound on a tracked LiDAR mask. The decoder's mask of a tracked car spreads onto
-# an untracked car that comes alongside (they share stride-16 tokens), and the carry then keeps the
-# spread for good. The scan itself says where one surface ends: the predictor (`cluster_bound`,
-# on by default) keeps only the mask's points on clusters its carry (the seeds) reaches. Complete
-# `my_carry_bound(mask, seeds, points)` -> (N,) bool, the mask's points to switch off: take the
-# scan's points inside the bird's-eye box of the mask and the seeds grown by 1 m, leave out the
-# ground (below their 10th-percentile height + 0.3 m), link the rest into clusters (two points
-# within 0.5 m are one surface: `geometry.dbscan(p, eps=0.5, min_samples=1)`), and return the mask's
-# points on clusters that hold no seed; nothing when no cluster holds one. On the dev split this
-# took the first-frame mask row from 70.5 / 74.4 to 71.1 / 75.7 (image / LiDAR mIoU). The same
-# clusters also say where the decoder left holes: `mask_carry.bound_clusters` returns, beside the
-# drop, the rest of each seeded cluster the mask holds half of (`cluster_fill`), which took the row
-# on to 72.6 / 78.3. Going further: change `my_carry_bound` to return that fill too, and find a
-# rule that keeps a touching neighbour (a bush against a parked car) out of it.
-
-
-def my_carry_bound(mask, seeds, points):
-    raise NotImplementedError
-
-
-check("carry_bound", my_carry_bound)
 
 nb.finish(args)

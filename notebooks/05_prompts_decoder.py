@@ -23,13 +23,14 @@ from data_synth import SceneConfig, generate_sequence
 from data_synth.view import log_sequence
 from sam4d_lite import notebook as nb
 from sam4d_lite.cli import choose_car
-from sam4d_lite.evaluate import box_of, corrective_click, first_click, truth
+from sam4d_lite.evaluate import box_of, corrective_click, first_click, project_image_mask, truth
 from sam4d_lite.exercises import check
-from sam4d_lite.mask_transfer import lift_clicks
+from sam4d_lite.extras import Extras, lift_clicks
 from sam4d_lite.metrics import iou
-from sam4d_lite.model import camera_to_model_pixels
+from sam4d_lite.modeling.frame import camera_to_model_pixels
 from sam4d_lite.predictor import SAM4DPredictor
-from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
+from sam4d_lite.projection import points_in_mask
+from sam4d_lite.modeling.prompts import ModalityPrompt, ObjectPrompt
 from sam4d_lite.viz import bev_image, log_masks, overlay_masks, save_strip
 
 args = nb.start("05_prompts_decoder", __doc__)
@@ -103,38 +104,18 @@ strip = nb.out_path("prompts.png")
 save_strip(strip, tiles, ncols=4, labels=labels)
 nb.image(strip, "figures/prompts")
 
-# %% The decoder alone, and with the mask moved across. Trained from scratch for a few hundred CPU
-# steps, our decoder segments the prompted modality but reaches the other one poorly from a click;
-# it refines a dense mask in either modality well (it learns that from the mask carry). So the
-# predictor decodes a frame prompted in one modality again, with the mask it already has moved
-# across by the calibration as the other modality's dense prompt (mask_transfer.py, sam4d-lite's
-# addition; SAM4DPredictor(cross_rounds=3) by default). cross_rounds=0 (and the lifted clicks of
-# the next cell off) is the paper's predictor: the decoder alone. Over the test split's objects this
-# takes one LiDAR click's image mIoU from about 30 to about 60 (docs/RESULTS.md); on this one car it
-# may do more or less.
-nb.section("the decoder alone vs the mask moved across")
-paper = SAM4DPredictor(model, device=predictor.device, cross_rounds=0, cross_pickup=False, cross_refine=(),
-                       lidar_support=0, lift_clicks=False)
-paper_state = paper.init_state(seq)
-rows = []
-for name in ("image click", "LiDAR click", "image box", "LiDAR BEV box"):
-    paper.reset_state(paper_state)
-    for c in prompts[name]:
-        _, ids, out = paper.add_new_points_or_box(paper_state, 0, car, **c)
-    alone = (out["img"][0].numpy() > 0, out["pts"][0].numpy() > 0)
-    moved = results[name]
-    rows.append({"prompt": name,
-                 "alone: image %": 100 * iou(alone[0], gts["img"]), "alone: LiDAR %": 100 * iou(alone[1], gts["pts"]),
-                 "moved: image %": 100 * iou(moved[0], gts["img"]), "moved: LiDAR %": 100 * iou(moved[1], gts["pts"])})
-nb.print_table(rows, fmt=".1f")
-
-# %% An image click is a ray. The prompt fields carry an image click into the LiDAR as every point
-# that projects near it: the car, the wall behind it, the road in front. The LiDAR says which of
-# them the pixel shows: the point nearest the camera among those projecting within one stride-4
-# cell of the click (mask_transfer.lift_clicks). The predictor adds it as a LiDAR click
-# (SAM4DPredictor(lift_clicks=True), the default; one image click on the test split: LiDAR mIoU
-# 47.9 -> 63.3). Look at the yellow point in the 3D view: it sits on the car's surface.
-nb.section("an image click lifted into the LiDAR")
+# %% The paper's predictor, and what the kit adds. The rows above come from `SAM4DPredictor(model)`,
+# the paper's predictor: the prompt goes to the prompt encoder, the decoder answers in both
+# modalities, and that is the output. What sam4d-lite adds beyond the paper is passed in as one
+# `extras.Extras` object, every rule off unless asked for, so that each can be measured against
+# the paper (`evaluate --extras NAME`). One of them concerns a click: an image click is a ray. The
+# prompt fields take it into the LiDAR as every point that projects near it: the car, the wall
+# behind it, the road in front. The LiDAR says which of them the pixel shows: the point nearest the
+# camera among those projecting within one stride-4 cell of the click (`extras.lift_clicks`).
+# `Extras(lift_clicks=True)` adds that point as a LiDAR click. Look at the yellow point in the 3D
+# view: where it sits says whether the lift found the car's surface; the table says what it did to
+# the masks of this one car (the evaluation measures it over many objects).
+nb.section("the paper's predictor and Extras(lift_clicks=True)")
 frame = predictor.frame_features(state, 0)
 S, (H, W) = frame.camera.image_size, frame.camera.orig_hw
 uv_model = camera_to_model_pixels(torch.tensor(img_click, dtype=torch.float32), S / W, S / H)
@@ -146,26 +127,47 @@ if len(which):
     rr.log("world/ego/lifted_click", rr.Points3D(xyz.numpy(), radii=0.4, colors=[255, 255, 0]), static=True)
 else:
     print("no LiDAR point projects near the click: nothing to lift")
-flat = SAM4DPredictor(model, device=predictor.device, lift_clicks=False)
-flat_state = flat.init_state(seq)
-_, ids, out = flat.add_new_points_or_box(flat_state, 0, car, **prompts["image click"][0])
-lifted = results["image click"]
-nb.print_table([{"image click": "as a ray", "image %": 100 * iou(out["img"][0].numpy() > 0, gts["img"]),
-                 "LiDAR %": 100 * iou(out["pts"][0].numpy() > 0, gts["pts"])},
-                {"image click": "lifted", "image %": 100 * iou(lifted[0], gts["img"]),
-                 "LiDAR %": 100 * iou(lifted[1], gts["pts"])}], fmt=".1f")
+lifting = SAM4DPredictor(model, device=predictor.device, extras=Extras(lift_clicks=True))
+print(f"the paper's predictor: extras {predictor.extras.enabled()}; the other: extras {lifting.extras.enabled()}")
+lift_state = lifting.init_state(seq)
+_, ids, out = lifting.add_new_points_or_box(lift_state, 0, car, **prompts["image click"][0])
+paper = results["image click"]
+nb.print_table([{"image click": "as a ray (paper)", "image %": 100 * iou(paper[0], gts["img"]),
+                 "LiDAR %": 100 * iou(paper[1], gts["pts"])},
+                {"image click": "lifted (extra)", "image %": 100 * iou(out["img"][0].numpy() > 0, gts["img"]),
+                 "LiDAR %": 100 * iou(out["pts"][0].numpy() > 0, gts["pts"])}], fmt=".1f")
+
+# %% From an image mask to the LiDAR, by geometry alone. What the decoder does across modalities can
+# be set against a rule with no learning in it. SAM2+Project (the baseline of Table 4,
+# `evaluate.project_image_mask`) gives a point to the object when it projects into the image mask;
+# it also takes in what lies behind the object on the same rays, the road and the walls seen past
+# the mask's edge. A depth window around the object's near surface keeps the object
+# (`projection.mask_points`, an exercise below). Here with the car's true image mask, and with the image
+# mask the paper's predictor made from the image box, against the decoder's own LiDAR mask. Neither
+# rule reaches the points the camera does not see (the car's far side, the part outside the image):
+# the decoder can.
+nb.section("an image mask moved into the LiDAR by geometry")
+K, c2l = seq.cameras["FRONT"].K, seq.cameras["FRONT"].camera_to_lidar
+rows = []
+for name, m_img in (("the true image mask", gts["img"]), ("the image mask of the box prompt", results["image box"][0])):
+    rows.append({"LiDAR mask": f"SAM2+Project of {name}",
+                 "LiDAR IoU %": 100 * iou(project_image_mask(seq, 0, "FRONT", m_img), gts["pts"])})
+    rows.append({"LiDAR mask": f"depth window of {name}",
+                 "LiDAR IoU %": 100 * iou(points_in_mask(m_img, fr.points, K, c2l).numpy(), gts["pts"])})
+rows.append({"LiDAR mask": "the decoder's, from the image box", "LiDAR IoU %": 100 * iou(results["image box"][1], gts["pts"])})
+nb.print_table(rows, fmt=".1f")
 
 # %% Inside the decoder: tokens and candidates. Here is one image click encoded by hand. The sparse
 # prompt tokens are [the click (UMPE + "positive" + "image" embeddings), the LiDAR placeholder].
 # A single click is ambiguous (the wheel, the car, the row of parked cars?), so, as SAM, the
 # decoder returns 3 candidate masks with a predicted IoU each and the predictor keeps the best;
-# with more prompts it uses one output (a lifted image click makes two: the predictor's image click
-# above used one output). Each candidate comes in both modalities from the same
-# mask token. A well-trained decoder's predicted IoU tracks the actual one.
+# with more prompts it uses one output (so does an image click with `Extras(lift_clicks=True)`,
+# which makes it two clicks). Each candidate comes in both modalities from the same mask token. A
+# well-trained decoder's predicted IoU tracks the actual one.
 nb.section("inside the decoder")
 frame = predictor.frame_features(state, 0)
 cam = seq.cameras["FRONT"]
-S = frame.camera.image_size  # the side the predictor runs the model at (test_image_size)
+S = frame.camera.image_size  # the side the model image is resized to
 uv_model = camera_to_model_pixels(torch.tensor(img_click, dtype=torch.float32), S / cam.width, S / cam.height)
 prompt = ObjectPrompt({"img": ModalityPrompt(points=uv_model, labels=torch.tensor([1]))})
 sparse, dense, fields = model.prompt_encoder([prompt], frame)
@@ -176,11 +178,11 @@ print(
 print(
     f"sparse prompt tokens {tuple(sparse.shape)} (click + LiDAR placeholder); dense: "
     + ", ".join(f"{m} {tuple(d.shape)}" for m, d in dense.items())
-    + "; prompt fields (sam4d-lite's addition, see sam4d_lite/prompt_fields.py): "
+    + "; prompt fields (sam4d-lite's addition, see sam4d_lite/modeling/prompt_fields.py): "
     + ", ".join(f"{m} {tuple(f.shape)}" for m, f in (fields or {}).items())
 )
 out = model.track_step(frame, [prompt], [[]], multimask=True)
-cand_img = model.upsample_image_logits(out.all_masks["img"][0], frame) > 0  # (K, H, W)
+cand_img = predictor.upsample_image_logits(out.all_masks["img"][0], frame) > 0  # (K, H, W), as the predictor returns them
 cand_pts = out.all_masks["pts"][0] > 0  # (K, N)
 rows, tiles, labels = [], [], []
 for k in range(cand_img.shape[0]):
@@ -258,7 +260,7 @@ if not trained:
 # %% Exercise: camera pixels to model pixels. The predictor takes clicks in camera pixels, the model
 # works on an S x S resize. Pixel centres sit at integer coordinates (OpenCV, and the generator's
 # rays), so pixel u spans [u - 0.5, u + 0.5]. Complete `my_model_pixels(uv, sx, sy)` with sx = S / W,
-# sy = S / H. Checked against `sam4d_lite.model.camera_to_model_pixels`.
+# sy = S / H. Checked against `sam4d_lite.modeling.model.camera_to_model_pixels`.
 nb.section("exercises")
 
 
@@ -269,12 +271,28 @@ def my_model_pixels(uv, sx, sy):
 
 check("model_pixels", my_model_pixels)
 
-# %% Exercise: a box mean. The decoder's image masks come out at stride 4; the predictor brings them
-# to the camera's resolution with a guided filter (`sam4d_lite/guided_upsampling.py`), which is built
-# from window means: the mean over the (2r+1) x (2r+1) window around each pixel, where a window that
-# crosses the image border averages only the pixels it holds. Complete `my_box_mean(x, radius)` for
-# (C, H, W) maps (a loop is fine; the library uses cumulative sums). Checked against
-# `sam4d_lite.guided_upsampling.box_mean`.
+# %% Exercise: the points an image mask shows. Complete `my_mask_points(mask, points, K,
+# camera_to_lidar)`, the depth window of the cell above: the LiDAR points (N, 3) whose projections
+# (nearest pixel, `geometry.project`) fall inside the (H, W) mask and in front of the camera
+# (z > 0.1), within [z_near - 0.5, z_near + 4] m of camera depth, z_near the 0.1 quantile of those
+# points' depths (the wall behind a loose mask's edge projects into it too); none when fewer than 3
+# fall inside. Checked against `sam4d_lite.projection.mask_points`.
+
+
+def my_mask_points(mask, points, K, camera_to_lidar):
+    # mask: (H, W) bool array; points: (N, 3) tensor; K (3, 3), camera_to_lidar (4, 4) tensors
+    raise NotImplementedError
+
+
+check("mask_points", my_mask_points)
+
+# %% Exercise: a box mean. The decoder's image masks come out at stride 4 and the predictor brings
+# them to the camera's resolution bilinearly, as SAM2 does. `Extras(guided_upsampling=True)` uses a
+# guided filter instead (`sam4d_lite/guided_upsampling.py`), which moves a boundary to where the
+# image's colour changes; it is built from window means: the mean over the (2r+1) x (2r+1) window
+# around each pixel, where a window that crosses the image border averages only the pixels it
+# holds. Complete `my_box_mean(x, radius)` for (C, H, W) maps (a loop is fine; the library uses
+# cumulative sums). Checked against `sam4d_lite.guided_upsampling.box_mean`.
 
 
 def my_box_mean(x, radius):

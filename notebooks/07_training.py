@@ -5,8 +5,9 @@ frame gets a prompt per object (its true mask with probability 0.5, a click 0.25
 one modality), sometimes a second frame gets corrective clicks, and the model tracks the rest
 from memory. Losses: focal x20 + dice on masks (only the best of several candidates), L1 on the
 predicted IoU, cross-entropy on the object score; a modality where the object is absent only
-learns "absent". `sam4d_lite/train.py` does this on a 2-core CPU; the shipped checkpoint came
-from `python -m sam4d_lite.train`.
+learns "absent". `sam4d_lite/train.py` does this on a 2-core CPU, by named recipes: the shipped
+checkpoint came from `python -m sam4d_lite.train --recipe lite-v2`, the run below is the
+`classroom` recipe.
 
     python notebooks/07_training.py [--quick] [--save F | --serve | --connect]
 
@@ -32,7 +33,6 @@ from sam4d_lite.exercises import check
 from sam4d_lite.predictor import DEFAULT_CHECKPOINT
 
 args = nb.start("07_training", __doc__)
-STEPS = 3 if args.quick else 60
 seq = generate_sequence(
     SceneConfig(
         seed=split_seeds("train")[0],
@@ -157,27 +157,26 @@ rr.log(
     static=True,
 )
 
-# %% A short run. `train` runs the recipe: AdamW with a one-cycle schedule, gradient clipping, one
-# clip per step, checkpoints (atomic, resumable exactly). Here a *tiny* model (width 32, 64x64
-# images, 0.5 m voxels) for a few steps, on our one sequence: enough to see the machinery and
-# the loss move, not to learn. Each row of train_log.csv is one step.
+# %% A short run: the classroom recipe. `T.RECIPES` names the kit's training runs, each a list of
+# stages of `TrainConfig` values: "lite-v2", the shipped checkpoint's, has two (single frames with
+# prompts, then clips tracked from memory); "classroom" has one, a *tiny* model (width 32, 64x64
+# images, 0.5 m voxels) on our one sequence, enough to see the machinery work and the loss move.
+# From the command line it is `python -m sam4d_lite.train --recipe classroom --out runs/classroom`,
+# and `--set steps=200` (or `--set stage2.lr=1e-3` in a recipe of several stages) changes a value,
+# as `recipe_configs` does here. `train` runs one stage: AdamW with a one-cycle schedule, gradient
+# clipping, one clip per step, checkpoints (atomic, resumable exactly). Each row of train_log.csv
+# is one step.
+overrides = ["steps=3"] if args.quick else []
+(tc,) = T.recipe_configs("classroom", overrides)
+STEPS = tc.steps
 nb.section(f"a short run ({STEPS} steps)")
-S_RUN = 64  # the tiny model's image size
+print(
+    f"recipe classroom: {T.RECIPES['classroom'][0]}"
+    + (f", with --set {' '.join(overrides)}" if overrides else "")
+)
 run_dir = args.out / "07_training_run"
-tc = T.TrainConfig(
-    steps=STEPS,
-    lr=3e-3,
-    clip_len=3,
-    max_objects=2,
-    image_size=S_RUN,
-    ckpt_every=STEPS,
-    min_pixels=100,
-    min_points=20,
-)
 t0 = time.perf_counter()
-ckpt, model = T.train(
-    tc, run_dir, data=str(seq_dir), model_config=T.tiny_config(image_size=S_RUN), rerun=False, progress=False
-)
+ckpt, model = T.train(tc, run_dir, data=str(seq_dir), rerun=False, progress=False)
 dt = time.perf_counter() - t0
 with open(run_dir / "train_log.csv") as f:
     log = list(csv.DictReader(f))

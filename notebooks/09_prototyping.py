@@ -7,7 +7,9 @@ evaluation functions (`sam4d_lite.evaluate`) then score it exactly as the defaul
 1. a memory *selection rule*: SAM4D attends to the N most recent unprompted frames (plus M
    prompted ones). A strided rule (every other frame, as SAM2's `memory_temporal_stride`) reaches
    twice as far back for the same attention cost; "prompted only" shows what recent memory buys.
-   Selection happens at test time, so it is benchmarked on the trained weights directly.
+   Selection happens at test time, so it is benchmarked on the trained weights directly. The
+   predictor decodes a tracked frame from memory-conditioned tokens alone (no prompt), so what a
+   rule lets the model see is what it tracks with.
 2. a LiDAR *encoder*: a lighter MinkUNet (no residual blocks). Encoders are learned, so each
    variant must be trained; here a tiny model for a few steps with the library's training step.
 
@@ -17,7 +19,9 @@ With no Rerun flag the recording goes to out/notebooks/09_prototyping.rrd (headl
 it with `rerun out/notebooks/09_prototyping.rrd`.
 """
 
-# %% Setup: the model and a small evaluation set (test split; quick: one short sequence).
+# %% Setup: the model and a small evaluation set. Prototypes are compared on the dev split: choices
+# are made on dev and val, and the test split is measured once, for what ships (quick: one short
+# sequence).
 import time
 
 import numpy as np
@@ -25,22 +29,22 @@ import rerun as rr
 import torch
 
 from data_synth import SceneConfig, generate_sequence
-from data_synth.splits import split_seeds
+from data_synth.splits import get_split, split_seeds
 from sam4d_lite import notebook as nb
 from sam4d_lite import train as T
 from sam4d_lite.data import ClipDataset
 from sam4d_lite.evaluate import markdown_table, run_semi, select_objects
 from sam4d_lite.exercises import check
-from sam4d_lite.lidar_encoder import LidarEncoder, LidarFeatures
-from sam4d_lite.memory import MemoryBank
-from sam4d_lite.model import SAM4DLite
+from sam4d_lite.modeling.lidar_encoder import LidarEncoder, LidarFeatures
+from sam4d_lite.modeling.memory import MemoryBank
+from sam4d_lite.modeling.model import SAM4DLite
 from sam4d_lite.predictor import SAM4DPredictor
 
 args = nb.start("09_prototyping", __doc__)
 NUM_SEQ, NUM_FRAMES, MAX_OBJ, TRAIN_STEPS = (1, 6, 2, 2) if args.quick else (2, 20, 4, 40)
 predictor, trained = nb.load_predictor(args.checkpoint)
 THINGS = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
-raw = [generate_sequence(SceneConfig(seed=s, num_frames=NUM_FRAMES)) for s in split_seeds("test")[:NUM_SEQ]]
+raw = [generate_sequence(c) for c in get_split("dev").configs(num_frames=NUM_FRAMES)[:NUM_SEQ]]
 seqs = [
     (
         s,
@@ -52,12 +56,13 @@ seqs = [
     for s in raw
 ]
 print(
-    f"evaluation set: {sum(len(o) for _, o in seqs)} objects in {len(seqs)} sequences of {NUM_FRAMES} frames"
+    f"evaluation set (dev split): {sum(len(o) for _, o in seqs)} objects in {len(seqs)} sequences of {NUM_FRAMES} frames"
 )
 
 # %% A new memory rule. `MemoryBank.select(frame_idx, reverse)` returns the entries a frame attends
-# to. Subclass it and change only that. Both rules keep the default's budget (N unprompted, M
-# prompted), so attention costs the same; they differ in *which* frames it sees.
+# to. Subclass it and change only that. The strided rule keeps the default's budget (N unprompted,
+# M prompted), so attention costs the same and only *which* frames it sees differs; the other two
+# are ablations that see less.
 
 
 class StridedMemoryBank(MemoryBank):
@@ -92,8 +97,9 @@ class EmptyBank(MemoryBank):
 
 
 # %% Plugging it in. The predictor takes the bank class as an argument (`bank_cls`); everything
-# else - prompts, propagation, memory attention - is unchanged. `keep` is raised so that the
-# strided rule's older frames are still stored.
+# else - prompts, propagation, memory attention - is unchanged. `keep` (how many frames back the
+# bank stores unprompted entries) is raised to 32, so that a rule reaching further back than the
+# default's 16 frames finds them stored.
 
 
 def with_bank(bank_cls, base: SAM4DPredictor) -> SAM4DPredictor:
@@ -102,7 +108,8 @@ def with_bank(bank_cls, base: SAM4DPredictor) -> SAM4DPredictor:
 
 
 # %% Benchmark against the default with the evaluation functions: the semi-supervised protocol of
-# Table 2 (mask prompts on the first frame, then propagation), on the same objects.
+# Table 2 (mask prompts on the first frame, then propagation), on the same objects and the same
+# weights; only `bank_cls` differs.
 nb.section("memory rules")
 rows = []
 for name, p in (
@@ -113,26 +120,40 @@ for name, p in (
 ):
     t0 = time.perf_counter()
     row = run_semi(p, seqs, "FRONT", kinds=("mask",), progress=False)[0]
-    rows.append({**row, "variant": name})
-    print(f"{name}: {time.perf_counter() - t0:.1f} s")
+    rows.append({**row, "variant": name, "bank_cls": p.options()["bank_cls"]})
+    print(f"{name} ({p.options()['bank_cls']}): {time.perf_counter() - t0:.1f} s")
 print(markdown_table("variant", rows, "sam4d"))
 rr.log(
     "tables/memory_rules",
     rr.TextDocument(markdown_table("variant", rows, "sam4d"), media_type=rr.MediaType.MARKDOWN),
     static=True,
 )
+
+# %% How far each rule moves the figure: its mIoU minus the default's, in points, per modality. The
+# bottom row is the reference for every other: with no memory a tracked frame sees only
+# `no_mem_embed`, so the gap between it and the default is all that memory attention is worth to
+# this checkpoint; a rule is worth what it adds to, or takes from, that gap. A checkpoint whose
+# memory attention has not learned to retrieve the object shows no gap, and then no rule can move
+# the figure: train one that does first (notebook 07, `python -m sam4d_lite.train`). On a handful of
+# objects a point or two is noise: score a rule that looks good on more of them. `run_semi` takes
+# any predictor, so `run_semi(with_bank(MyBank, predictor), seqs, "FRONT")` scores yours on as many
+# dev sequences as you generate (the full mode, without --quick, already takes more).
+base = rows[0]
+nb.print_table(
+    [
+        {
+            "variant": r["variant"],
+            "image mIoU": r["image_miou"],
+            "LiDAR mIoU": r["lidar_miou"],
+            "image vs default": f"{r['image_miou'] - base['image_miou']:+.1f}",
+            "LiDAR vs default": f"{r['lidar_miou'] - base['lidar_miou']:+.1f}",
+        }
+        for r in rows
+    ],
+    fmt=".1f",
+)
 if not trained:
     print("(untrained model: the numbers are chance level; run it with the trained checkpoint)")
-
-# %% Read the last row first. With session 5's weights, an empty memory tracks as well as the
-# default (dev split, 72 objects, first-frame mask: 59.4 / 74.8 image / LiDAR mIoU without memory,
-# 59.1 / 74.2 with it): the model tracks by the mask carry (`mask_carry.py`, the previous frame's
-# masks as this frame's dense prompt), and its memory attention, trained where the carry already
-# answers every frame, learned almost nothing (with the carry switched off it tracks nothing at
-# all). So on these weights a selection rule can only move the figures a little: to study memory
-# rules, first train a model that needs its memory, e.g. `python -m sam4d_lite.train ... --carry-none
-# 0.5`, which withholds half the carries in training (a 100-step fine-tune of those weights
-# with it: still 0.6 / 0.0 with the carry off - the memory path needs a longer run than that).
 
 # %% A new LiDAR encoder. Any module whose `forward(points)` returns `LidarFeatures` (strides 16, 8
 # and 4 on the voxel pyramid of the config's voxel size, per-point features) fits. First check
@@ -205,7 +226,7 @@ for name, enc_cls in (("default", LidarEncoder), ("lighter", LighterLidarEncoder
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
         opt.step()
-        losses.append(float(loss))
+        losses.append(float(loss.detach()))
         rr.set_time("step", sequence=step)
         rr.log(f"train/{name}/loss", rr.Scalars(float(loss)))
     t_train = time.perf_counter() - t0

@@ -16,7 +16,7 @@ from pathlib import Path
 import torch
 import torch.nn.functional as F
 
-from .model import SAM4DConfig, SAM4DLite
+from .modeling.model import SAM4DConfig, SAM4DLite
 
 
 def atomic_torch_save(obj, path: str | Path) -> None:

@@ -65,7 +65,7 @@ from data_synth.classes import THING_CLASS_IDS
 from data_synth.io import load_frame, load_sequence
 from data_synth.sequence import Frame, Sequence
 
-from .model import FrameInput
+from .modeling.frame import FrameInput
 
 __all__ = ["CATEGORIES", "Augmentation", "Clip", "ClipDataset", "ClipFrame", "nearest_resize"]
 

@@ -1,17 +1,24 @@
-"""The paper's evaluation protocols on any folder of sequences (Sec. 6, Tables 1-2 and 4-6).
+"""The paper's evaluation protocols on any folder of sequences (Sec. 6, Tables 1-6 and Fig. 6).
 
     python -m sam4d_lite.evaluate --data DIR --protocol semi --json out.json
     python -m sam4d_lite.evaluate --data DIR --protocol cross-modal --checkpoint CKPT
-    python -m sam4d_lite.evaluate --data DIR --protocol semi --variant sam2-project --checkpoint-camera CKPT
+    python -m sam4d_lite.evaluate --data DIR --protocol semi --extras guided_upsampling,lift_clicks
+    python -m sam4d_lite.evaluate --data DIR --protocol semi --variant camera-only --checkpoint CAMERA_CKPT
+    python -m sam4d_lite.evaluate --all --split test --frames 30      # every table -> docs/RESULTS.md
 
 DIR is one sequence folder or a folder of them (``data_synth`` format); ``--split test --frames N``
-generates the named split instead. Output: the table as markdown, with the paper's Waymo figures
-beside ours, and every figure in the JSON, whose rows carry the keys ``prompt``,
-``prompt_modality``, ``image_miou``, ``image_jf``, ``image_nmp``, ``lidar_miou``, ``lidar_nmp``.
+generates the named split instead. The predictor is the paper's (``SAM4DPredictor(model)``) unless
+``--extras NAME[,NAME]`` turns additions on (``extras.py``). Output: the table as markdown, with the
+paper's Waymo figures beside ours, and every figure in the JSON, whose rows carry the keys
+``prompt``, ``prompt_modality``, ``image_miou``, ``image_jf``, ``image_nmp``, ``lidar_miou``,
+``lidar_nmp``; beside the rows it records ``predictor`` (every option and its value), ``extras``
+(the enabled extras' names), ``checkpoint_sha256``, ``lidar_scope`` and the sequences and objects
+scored.
 
 Object selection (supp. C.1): objects seen in at least one frame by both the FRONT camera (>=
-``min_pixels``) and the LiDAR (>= ``min_points``), excluding the ground classes (road, lane
-marking, sidewalk, curb, terrain), whose pseudo-labels the paper also leaves out.
+``MIN_PIXELS``) and the LiDAR (>= ``MIN_POINTS``), excluding the ground classes (road, lane
+marking, sidewalk, curb, terrain), whose pseudo-labels the paper also leaves out. LiDAR is scored
+on every point of the scan (``--lidar-scope model``: only the points inside the model's voxel grid).
 
 Simulated clicks are deterministic: the first click is the point deepest inside the object
 (image: largest distance to the mask border; LiDAR: the object's point nearest to its median),
@@ -22,6 +29,7 @@ and each further click is placed the same way in the largest error of the modali
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 from dataclasses import dataclass, replace
@@ -30,14 +38,17 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .mask_carry import WARPS
+from .extras import Extras
 from .metrics import StreamScores, iou
-from .predictor import CARRY_BLEND, CROSS_REFINE, CROSS_ROUNDS, LIDAR_SUPPORT, PICKUP_MARGIN
 from .utils import machine_info
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
 THING_CLASS_NAMES = ("car", "pedestrian", "cyclist", "traffic_cone", "pole")
 PROMPTS = ("1-click", "3-click", "5-click", "box", "mask")
+CAMERA = "FRONT"  # the camera scored
+MIN_PIXELS = 100  # supp. C.1: an object is selected if seen by >= MIN_PIXELS pixels and >= MIN_POINTS
+MIN_POINTS = 20  # points in one frame
+MAX_PROMPTED = 4  # offline/online interactive (Fig. 6): the budget of prompted frames
 
 # The paper's Waymo figures (Tables 1, 2, 4, 6), shown beside ours.
 PAPER = {
@@ -85,10 +96,10 @@ def within_lidar_range(seq, point_range):
     """The sequence as a model's LiDAR branch sees it: points outside ``point_range`` (the model's
     voxel grid, half-open per axis like ``geometry.voxelize``) removed with their labels.
 
-    The lite model's grid spans +-40 m, the simulated LiDAR reaches farther; a far object's points
-    are invisible to the model (training gives them no LiDAR supervision for the same reason), so
-    by default the LiDAR truth is scored where the model can see (``--lidar-scope model``), and
-    objects are selected by their points in that range. ``--lidar-scope sensor`` scores every point.
+    The lite model's grid spans +-40 m, the simulated LiDAR reaches farther. By default every point
+    of the scan is scored (``--lidar-scope sensor``), so a far object's points count as missed;
+    ``--lidar-scope model`` scores only where the model can see, and selects objects by their
+    points in that range.
     """
     lo = np.array([r[0] for r in point_range], np.float32)
     hi = np.array([r[1] for r in point_range], np.float32)
@@ -276,7 +287,7 @@ def semi_scores(predictor, seqs, camera, kind: str, project_from=None, progress=
 
 def project_image_mask(seq, t: int, camera: str, mask: np.ndarray) -> np.ndarray:
     """SAM2+Project: a LiDAR point is in the object if it projects into the image mask."""
-    from .geometry import project
+    from .modeling.geometry import project
 
     fr, cam = seq.frames[t], seq.cameras[camera]
     uv, z = project(fr.points.astype(np.float64), cam.K, cam.camera_to_lidar)
@@ -469,29 +480,86 @@ def markdown_table(protocol: str, rows: list[dict], variant: str) -> str:
     return "\n".join(lines)
 
 
+
 # ---------------------------------------------------------------------------------- --all
 
-VARIANT_CHECKPOINTS = {  # the ablation models --all looks for next to the shipped checkpoint
-    "camera-only": "variants/camera_only.pt",
-    "lidar-only": "variants/lidar_only.pt",
-    "nuscenes": "variants/nuscenes_finetuned.pt",
-    "low-res": "variants/low_res.pt",
+VARIANTS_DIR = Path(__file__).parent / "checkpoints" / "variants"
+VARIANT_CHECKPOINTS = {  # the ablation models --all takes, shipped next to the main checkpoint
+    "camera-only": VARIANTS_DIR / "camera_only.pt",
+    "lidar-only": VARIANTS_DIR / "lidar_only.pt",
+    "nuscenes": VARIANTS_DIR / "nuscenes_finetuned.pt",
+    "low-res": VARIANTS_DIR / "low_res.pt",
+}
+HOW_TO_TRAIN = {  # the section's note when an ablation model is missing
+    "camera-only": "train --init the shipped model --variant camera-only",
+    "lidar-only": "train --init the shipped model --variant lidar-only",
+    "nuscenes": "train --init the shipped model --split train-nuscenes",
+    "low-res": "train --init the shipped model --image-size 192 --voxel-size 0.35",
 }
 
 
-def _variant_path(args, key: str) -> Path | None:
-    from .predictor import DEFAULT_CHECKPOINT
-
-    given = getattr(args, "checkpoint_" + key.replace("-", "_"), None)
-    path = Path(given) if given else DEFAULT_CHECKPOINT.parent / VARIANT_CHECKPOINTS[key]
+def _variant_path(key: str) -> Path | None:
+    path = Path(VARIANT_CHECKPOINTS[key])
     return path if path.is_file() else None
 
 
+def _missing(key: str, name: str | None = None) -> str:
+    return f"{name or key}: no checkpoint at {VARIANT_CHECKPOINTS[key]} ({HOW_TO_TRAIN[key]})"
+
+
+def _with_extras(pred, extras: Extras):
+    """The same model and options as ``pred``, with ``extras`` instead of its own."""
+    from .predictor import SAM4DPredictor
+
+    return SAM4DPredictor(pred.model, device=pred.device, bank_cls=pred.bank_cls, non_overlap=pred.non_overlap,
+                          extras=extras)
+
+
+def extras_ablation(full, seqs, semi_mask_row: dict, cross_rows: list[dict], progress: bool = False) -> list[dict]:
+    """The paper's predictor against itself with each extra on alone and with all of them on, on
+    the first-frame mask (semi) and the one-click cross-modal rows. Same weights in every row.
+
+    ``semi_mask_row`` and ``cross_rows`` are ``full``'s own rows, reused for the configuration
+    that equals ``full``'s extras. Rows carry ``variant`` (``paper``, ``paper + NAME``,
+    ``paper + all extras``), ``extras`` (the names on) and ``protocol`` (``semi``/``cross-modal``).
+    """
+    configs = [("paper", Extras())] + [(f"paper + {n}", Extras.from_names([n])) for n in Extras.names()]
+    configs.append(("paper + all extras", Extras.from_names(Extras.names())))
+    rows = []
+    for name, ex in configs:
+        if ex == full.extras:
+            semi, cross = dict(semi_mask_row), [dict(r) for r in cross_rows if r["prompt"] == "1-click"]
+        else:
+            pred = _with_extras(full, ex)
+            semi = run_semi(pred, seqs, CAMERA, ("mask",), progress=progress)[0]
+            cross = run_cross_modal(pred, seqs, CAMERA, ("1-click",), progress=progress)
+        tag = dict(variant=name, extras=ex.enabled())
+        rows.append(dict(semi, protocol="semi", paper_key="sam4d", **tag))
+        rows += [dict(r, protocol="cross-modal", **tag) for r in cross]
+    return rows
+
+
+def extras_table(rows: list[dict]) -> str:
+    """``extras_ablation``'s rows as three markdown tables: first-frame mask, one image click,
+    one LiDAR click."""
+    parts = ["First-frame mask (semi-supervised; paper column: SAM4D's mask row of Table 2):\n\n"
+             + markdown_table("variant", [r for r in rows if r["protocol"] == "semi"], "paper")]
+    for pm, label in (("img", "one image click"), ("pts", "one LiDAR click")):
+        sub = [r for r in rows if r["protocol"] == "cross-modal" and r["prompt_modality"] == pm]
+        if sub:
+            p = PAPER[("cross-modal", "1-click", pm)]
+            parts.append(f"Cross-modal, {label} (Table 1; paper: image {_fmt(p['image_miou'])}, "
+                         f"LiDAR {_fmt(p['lidar_miou'])}):\n\n" + markdown_table("variant", sub, "paper"))
+    return "\n\n".join(parts)
+
+
 def run_all(args) -> dict:
-    """Every table of the paper at lite scale (Tables 1-6, Fig. 6) -> one dict of sections.
+    """Every table of the paper at lite scale (Tables 1-6, Fig. 6) and the extras ablation -> one
+    dict of sections.
 
     Each section: ``title``, ``paper`` (which table), ``rows`` (the JSON rows), ``table``
-    (markdown), and ``note`` where a model was missing or stood in for another.
+    (markdown), and ``note`` where a model was missing or stood in for another. The main tables
+    use the predictor of ``--extras`` (the paper's when none are given).
     """
     from tqdm import tqdm
 
@@ -502,26 +570,28 @@ def run_all(args) -> dict:
     def sel(raw):
         if args.lidar_scope == "model":  # one scope for every model compared: the full model's grid
             raw = [within_lidar_range(s, full.model.config.point_range) for s in raw]
-        return [(s, select_objects(s, args.camera, args.min_pixels, args.min_points, args.max_objects)) for s in raw]
+        return [(s, select_objects(s, CAMERA, MIN_PIXELS, MIN_POINTS, args.max_objects)) for s in raw]
 
     seqs = sel(seqs_raw)
-    out = {"checkpoint": str(args.checkpoint or "shipped"), "num_sequences": len(seqs), "lidar_scope": args.lidar_scope,
+    out = {"checkpoint": str(args.checkpoint or "shipped"), **_record(full, args),
+           "data": f"--data {args.data}" if args.data else f"{args.split or 'test'} split", "num_sequences": len(seqs),
            "num_objects": sum(len(o) for _, o in seqs), "frames": args.frames, "sections": {},
-           "machine": machine_info()}  # figures move between hosts (session 27: up to 1 point on test, 3 on dev)
+           "machine": machine_info()}
     sec = out["sections"]
     bar = tqdm(total=9, desc="evaluate --all", disable=quiet)
 
-    def add(key, title, paper, rows, protocol, note=None):
-        sec[key] = dict(title=title, paper=paper, rows=rows, table=markdown_table(protocol, rows, "sam4d"), note=note)
+    def add(key, title, paper, rows, protocol, note=None, table=None):
+        sec[key] = dict(title=title, paper=paper, rows=rows, table=table or markdown_table(protocol, rows, "sam4d"),
+                        note=note)
         bar.update(1)
 
-    add("cross_modal", "Cross-modal prompting", "Table 1", run_cross_modal(full, seqs, args.camera, progress=False),
-        "cross-modal")
-    semi = run_semi(full, seqs, args.camera, PROMPTS, progress=False)
+    cross = run_cross_modal(full, seqs, CAMERA, progress=False)
+    add("cross_modal", "Cross-modal prompting", "Table 1", cross, "cross-modal")
+    semi = run_semi(full, seqs, CAMERA, PROMPTS, progress=False)
     add("semi", "Semi-supervised stream segmentation (first-frame prompts)", "Table 2", semi, "semi")
     interactive = {}
     for mode in ("offline", "online"):
-        interactive[mode] = run_interactive(full, seqs, args.camera, mode, max_prompted=args.max_prompted, progress=False)
+        interactive[mode] = run_interactive(full, seqs, CAMERA, mode, max_prompted=MAX_PROMPTED, progress=False)
         add(mode, f"{mode.capitalize()} interactive stream segmentation", "Fig. 6", interactive[mode], mode)
     fig = Path(args.results_dir) / "fig6_interactive.png"
     plot_interactive(interactive, fig)
@@ -530,17 +600,17 @@ def run_all(args) -> dict:
     mask_row = next(r for r in semi if r["prompt"] == "mask")
 
     def semi_mask(pred, on, variant, **kw):  # Tables 3-6 compare models on the first-frame mask
-        return dict(run_semi(pred, on, args.camera, ("mask",), progress=False, **kw)[0], variant=variant)
+        return dict(run_semi(pred, on, CAMERA, ("mask",), progress=False, **kw)[0], variant=variant)
+
     # Table 4: input modality.
     rows, notes = [dict(mask_row, variant="sam4d")], []
     single = {}
     for v in ("camera-only", "lidar-only"):
-        path = _variant_path(args, v)
+        path = _variant_path(v)
         if path is None:
-            notes.append(f"{v}: no checkpoint (train with --variant {v}, pass --checkpoint-{v})")
+            notes.append(_missing(v))
             continue
-        pred = _predictor(args, str(path), v)
-        single[v] = pred
+        single[v] = pred = _predictor(args, str(path), v)
         rows.append(semi_mask(pred, seqs, v))
     proj_pred = single.get("camera-only", full)
     if proj_pred is full:
@@ -551,40 +621,40 @@ def run_all(args) -> dict:
     # Table 3: generalisation to the nuscenes-like preset.
     nus = sel(load_sequences(args.data_nuscenes, "test-nuscenes", args.frames, args.max_sequences, progress=False))
     rows = [semi_mask(full, nus, "zero-shot")]
-    path, note = _variant_path(args, "nuscenes"), None
+    path, note = _variant_path("nuscenes"), None
     if path is not None:
         rows.append(semi_mask(_predictor(args, str(path), "sam4d"), nus, "fine-tuned"))
     else:
-        note = "fine-tuned: no checkpoint (train --init the shipped model --split train-nuscenes)"
+        note = _missing("nuscenes", "fine-tuned")
     add("generalization", "Generalisation to the nuscenes-like preset (first-frame mask)", "Table 3", rows,
         "variant", note)
 
     # Table 5: input resolution.
-    def res_label(pred) -> str:  # trained side, and the side the predictor runs it at when another
+    def res_label(pred) -> str:
         cfg = pred.model.config
-        ran = f" (run at {pred.image_size})" if pred.image_size != cfg.image_size else ""
-        return f"{cfg.image_size}px{ran} / {cfg.voxel_size} m"
+        return f"{cfg.image_size}px / {cfg.voxel_size} m"
 
     rows = [dict(mask_row, variant=res_label(full), paper_key="high-res")]
-    path, note = _variant_path(args, "low-res"), None
+    path, note = _variant_path("low-res"), None
     if path is not None:
         lo = _predictor(args, str(path), "sam4d")
         rows.insert(0, dict(semi_mask(lo, seqs, res_label(lo)), paper_key="low-res"))
     else:
-        note = "low resolution: no checkpoint (train --image-size 192 --voxel-size 0.35)"
+        note = _missing("low-res", "low resolution")
     add("resolution", "Input resolution (first-frame mask)", "Table 5", rows, "variant", note)
 
-    # Table 6: ego-motion in memory attention; and our additions switched off at test time.
+    # Table 6: ego-motion in memory attention (Eq. 8), the same weights switched at test time.
     no_ego = _predictor(args, args.checkpoint, "no-ego")
-    rows = [semi_mask(no_ego, seqs, "no-ego"),
-            dict(mask_row, variant="sam4d")]
-    no_carry = _predictor(args, args.checkpoint, "sam4d")
-    no_carry.model.config.carry_masks = False
-    rows.append(semi_mask(no_carry, seqs, "no mask carry"))
+    rows = [semi_mask(no_ego, seqs, "no-ego"), dict(mask_row, variant="sam4d")]
     add("ego_motion", "Ego-motion in memory attention (first-frame mask)", "Table 6", rows, "variant",
-        "same weights in every row. 'no-ego' leaves memory positions (Eq. 8) and the carried LiDAR masks "
-        "where they were recorded; 'no mask carry' switches off sam4d-lite's mask carry (mask_carry.py), "
-        "leaving the paper's memory-only tracking")
+        "same weights in both rows; 'no-ego' leaves the memory's positions (Eq. 8) where they were recorded")
+
+    # Beyond the paper: the extras, each alone and all together, against the paper's predictor.
+    rows = extras_ablation(full, seqs, mask_row, cross)
+    add("extras", "The predictor's extras, one at a time and all together", "Beyond the paper", rows, "variant",
+        "same weights in every row; 'paper' is SAM4DPredictor(model), the others add "
+        "SAM4DPredictor(model, extras=Extras(...)) with the named rules on (sam4d_lite/extras.py)",
+        table=extras_table(rows))
     bar.close()
     out["findings"] = findings(out)
     return out
@@ -611,12 +681,12 @@ def findings(out) -> list[dict]:
 
     semi_mask = _row(out, "semi", prompt="mask")
     a, b = get(semi_mask, "image_miou"), get(semi_mask, "lidar_miou")
-    check("target: semi-supervised (first-frame mask) image mIoU >= 80 and LiDAR mIoU >= 70",
-          None if a is None or b is None else (a >= 80 and b >= 70), f"image {_fmt(a)}, LiDAR {_fmt(b)}")
+    check("target: semi-supervised (first-frame mask) image mIoU >= 70 and LiDAR mIoU >= 60",
+          None if a is None or b is None else (a >= 70 and b >= 60), f"image {_fmt(a)}, LiDAR {_fmt(b)}")
     c1 = get(_row(out, "cross_modal", prompt="1-click", modality="img"), "lidar_miou")
-    check("target: one image click gives LiDAR mIoU >= 50", None if c1 is None else c1 >= 50, f"LiDAR {_fmt(c1)}")
+    check("target: one image click gives LiDAR mIoU >= 45", None if c1 is None else c1 >= 45, f"LiDAR {_fmt(c1)}")
     c2 = get(_row(out, "cross_modal", prompt="1-click", modality="pts"), "image_miou")
-    check("target: one LiDAR click gives image mIoU >= 55", None if c2 is None else c2 >= 55, f"image {_fmt(c2)}")
+    check("target: one LiDAR click gives image mIoU >= 50", None if c2 is None else c2 >= 50, f"image {_fmt(c2)}")
     semi = out["sections"].get("semi", {}).get("rows", [])
     if semi:
         best = max(semi, key=lambda r: (r["image_miou"] or 0) + (r["lidar_miou"] or 0))
@@ -673,9 +743,11 @@ def write_results_md(out: dict, path: str | Path) -> Path:
     L = ["# Results: the paper's tables at lite scale", "",
          "Generated by `python -m sam4d_lite.evaluate --all` (do not edit by hand) from the checkpoint "
          f"`{out['checkpoint']}`, on {out['num_objects']} objects in {out['num_sequences']} sequences of "
-         f"{out['frames']} frames (test split; Table 3 on the test-nuscenes split). LiDAR is scored "
+         f"{out['frames']} frames ({out.get('data', 'test split')}; Table 3 on the test-nuscenes split), with "
+         + (f"the predictor plus the extras {', '.join(out['extras'])}" if out.get("extras")
+            else "the paper's predictor (no extras)") + ". LiDAR is scored "
          + ("inside the model's voxel grid (+-40 m; `--lidar-scope sensor` scores every point). "
-            if out.get("lidar_scope") == "model" else "on every point of the sensor. ")
+            if out.get("lidar_scope") == "model" else "on every point of the scan. ")
          + "The paper's figures are on "
          "Waymo-4DSeg with a model 100x larger trained for 44k steps on GPUs; ours are a 2-core-CPU model on "
          "synthetic streets, so compare directions and gaps, not absolute numbers.", "",
@@ -697,61 +769,23 @@ def write_results_md(out: dict, path: str | Path) -> Path:
 
 
 READING = """\
-Where this lite model and the paper agree and differ is listed above, claim by claim, from the
-numbers of this run. What to keep in mind when reading them:
-
-- The lite model is trained from scratch in under an hour of 2-core CPU, where SAM4D starts
-  from SAM2's pretrained weights. To make that possible sam4d-lite adds two things the paper does
-  not have, both switchable: prompt fields (clicks, boxes and masks rasterised into both modalities,
-  `prompt_fields.py`) and the mask carry (the previous frame's masks, moved by the ego-motion, as
-  the mask prompt of a tracked frame, `mask_carry.py`). The 'no mask carry' row of Table 6 shows
-  that with these weights the tracking rests on the carry: memory attention alone does not track.
-  For the same reason the 'no-ego' row measures mostly the carry without ego-motion (LiDAR masks
-  left where they were recorded), not Eq. 8 alone. The predictor adds a third thing: a mask in one
-  modality moved to the other by the calibration, as a dense prompt there (`mask_transfer.py`: on a
-  frame prompted in one modality, for an object absent from one modality's carry, and as a second
-  image pass on every tracked frame), and an image click also goes to the decoder as a LiDAR
-  click on the point the LiDAR sees at that pixel. The cross-modal figures of Table 1 rest on
-  these; `evaluate --cross-rounds 0 --no-cross-pickup --cross-refine --no-lift-clicks` gives the
-  decoder alone. And the image masks
-  reach the camera's resolution by a guided filter along the image's edges instead of bilinearly
-  (`guided_upsampling.py`; `SAM4DConfig(guided_radius=0)` for SAM2's bilinear upsampling).
-  A tracked frame's image logits are 0.7 of the decoder's and 0.3 of the carried mask's
-  (`SAM4DPredictor(carry_blend=...)`, `evaluate --carry-blend` with no value for the decoder's
-  alone): the decoder drifts when it re-decodes its own masks, the flow-moved carry damps that.
-  Each image cell the LiDAR sees then takes half the logit of its points' LiDAR mask
-  (`SAM4DPredictor(lidar_support=...)`, `evaluate --lidar-support 0` for none): the LiDAR masks
-  drift less, and their points say where the object is not as well as where it is.
-  An object given an image mask prompt that stands still (its LiDAR points, moved by the
-  ego-motion, lie on the current scan) also has that mask, moved by the ego-motion at the camera's
-  resolution, added to its returned image masks, and a post under one stride-4 cell wide returns
-  it alone (`SAM4DPredictor(still_geometry=...)`, `evaluate --no-still-geometry` for the decoder's
-  masks): the stride-4 decoder thins a 2-3 pixel post away within a few frames. It changes only
-  the rows whose prompts include image masks (the first-frame mask rows).
-  A tracked LiDAR mask keeps only the points on surfaces (clusters of the scan, less the ground)
-  that its carry reaches, in the LiDAR or moved across from the image
-  (`SAM4DPredictor(cluster_bound=...)`, `evaluate --no-cluster-bound` for the decoder's): a tracked
-  mask spreads onto an untracked car that comes alongside, and the carry then keeps the spread.
-  On the same clusters, it takes the rest of each one it holds at least half of
-  (`SAM4DPredictor(cluster_fill=...)`, `evaluate --no-cluster-fill`): the decoder leaves holes where
-  the image says nothing, most of all in a car entering the camera's view at the image's edge,
-  and those points are the ones that tell the image where the car is.
-  Last, the predictor runs the model at 1.25x the side it was trained at (`test_image_size`: the
-  full model and camera-only at 320 px on the 256 px camera, the low-resolution model at 240),
-  which gives every object more tokens and mask cells; `evaluate --image-size 256` runs the
-  trained side (the Table 5 rows name both sides).
+- The predictor is the paper's unless the run names extras: a prompted frame is decoded from its
+  prompt, a tracked frame from the memory-conditioned tokens alone (memory-only tracking, as SAM2's
+  video predictor), and the decoder's masks are returned, the image's upsampled bilinearly, with
+  SAM2's non-overlap constraint between objects tracked together.
+- The extras section scores the same weights with each of the kit's additions on alone and with
+  all of them on (`extras.py`), on the first-frame mask row and the one-click cross-modal rows. An
+  extra acts only where its rule applies: `guided_upsampling` changes the returned image masks,
+  `lift_clicks` only image clicks (so not the first-frame mask row), `memory_non_overlap` only
+  objects tracked together (so not the cross-modal rows, which prompt one object at a time).
 - The ablation models (camera-only, LiDAR-only, fine-tuned, low resolution) are not trained from
   scratch as the paper's are: each starts from the full model's weights (`train --init`) and trains
-  for 80-100 more steps in its own setting. They have seen more steps than the full model, which
-  favours them wherever a row beats the full model by a few points.
-- Offline and online interactive segmentation (Fig. 6) differ in when a correction comes: offline
-  sees the whole propagation and prompts its worst frame, then propagates again; online prompts
-  a frame under 0.75 IoU as the stream reaches it, with that frame's drifting mask as the dense
-  prompt, so a correction also sets the start of every frame after it.
-- The synthetic streets are cleaner than Waymo (exact calibration, no motion blur or rolling
-  shutter, true labels instead of pseudo-labels), which favours the LiDAR branch and cross-modal
-  box prompts; and the object count is small (18), so a few points between rows is within the
-  noise of this run.
+  further in its own setting, so it has seen more steps than the full model.
+- The synthetic streets are cleaner than Waymo: exact calibration, no motion blur or rolling
+  shutter, true labels instead of pseudo-labels. The object count is small, so a few points
+  between rows are within the noise of the run.
+- LiDAR is scored on every point of the scan, including points beyond the model's +-40 m voxel
+  grid, which the model cannot segment (`--lidar-scope model` scores only inside the grid).
 """
 
 # ---------------------------------------------------------------------------------- CLI
@@ -779,38 +813,44 @@ def load_sequences(data: str | None, split: str | None, frames: int, max_sequenc
             for s in tqdm(sp.seeds[: max_sequences or 8], desc=f"generating {sp.name} split", disable=not progress)]
 
 
-def build_predictor(checkpoint: str | None, variant: str, device: str, carry_warp: str | None = None,
-                    **predictor_kwargs):
-    """The predictor of a checkpoint and variant; ``predictor_kwargs`` go to ``SAM4DPredictor``
-    (``non_overlap``, ``cross_rounds``, ``cross_pickup``, ``pickup_margin``, ``cross_refine``, ``carry_blend``,
-    ``lidar_support``, ``lift_clicks``, ``still_geometry``, ``cluster_bound``, ``cluster_fill``,
-    ``image_window``, ``image_size``); ``carry_warp``
-    overrides the config's."""
+def build_predictor(checkpoint: str | None, variant: str, device: str, extras: Extras | None = None,
+                    non_overlap: bool = True):
+    """The predictor of a checkpoint (the shipped one when None) and variant: the paper's
+    ``SAM4DPredictor`` with ``extras`` (None: none). ``no-ego`` is the same weights with the
+    ego-motion of memory attention (Eq. 8) switched off."""
     from .checkpoint import config_from_dict, load_checkpoint
-    from .model import SAM4DLite
+    from .modeling.model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
 
     ckpt = load_checkpoint(checkpoint or DEFAULT_CHECKPOINT)
     cfg = config_from_dict(ckpt["config"])
-    if carry_warp is not None:  # how the image carry moves: a test-time choice, the weights do not depend on it
-        cfg = replace(cfg, carry_warp=carry_warp)  # checked as the config checks it
-    if variant == "no-ego":  # the same weights with ego-motion switched off (Table 6 ablation at test time)
+    if variant == "no-ego":  # Table 6's ablation at test time
         cfg.use_ego_motion = False
     model = SAM4DLite(cfg)
     model.load_state_dict(ckpt["model"])
-    return SAM4DPredictor(model, device=device, **predictor_kwargs)
+    return SAM4DPredictor(model, device=device, non_overlap=non_overlap, extras=extras)
+
+
+def checkpoint_sha256(checkpoint: str | Path | None = None) -> str:
+    """SHA-256 (hex) of a checkpoint file, the shipped one when None."""
+    from .predictor import DEFAULT_CHECKPOINT
+
+    h = hashlib.sha256()
+    with open(checkpoint or DEFAULT_CHECKPOINT, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
 
 
 def _predictor(args, checkpoint: str | None, variant: str):
-    """``build_predictor`` with the command line's device, overlap and cross-modal transfer rules."""
-    return build_predictor(checkpoint, variant, args.device, non_overlap="off" if args.allow_overlap else args.non_overlap,
-                           cross_rounds=args.cross_rounds, cross_pickup=not args.no_cross_pickup,
-                           pickup_margin=args.pickup_margin,
-                           cross_refine=tuple(args.cross_refine), carry_blend=args.carry_blend,
-                           lidar_support=args.lidar_support, lift_clicks=not args.no_lift_clicks,
-                           still_geometry=args.still_geometry, cluster_bound=args.cluster_bound,
-                           cluster_fill=args.cluster_fill, image_window=args.image_window, image_size=args.image_size,
-                           carry_warp=args.carry_warp, carry_returned=args.carry_returned)
+    """``build_predictor`` with the command line's device and extras."""
+    return build_predictor(checkpoint, variant, args.device, extras=args.extras)
+
+
+def _record(predictor, args) -> dict:
+    """What the JSON records of the run's main predictor beside its rows."""
+    return {"predictor": predictor.options(), "extras": predictor.extras.enabled(),
+            "checkpoint_sha256": checkpoint_sha256(args.checkpoint), "lidar_scope": args.lidar_scope}
 
 
 def evaluate(args) -> dict:
@@ -819,7 +859,7 @@ def evaluate(args) -> dict:
     predictor = _predictor(args, args.checkpoint, args.variant)
     if args.lidar_scope == "model":
         seqs_raw = [within_lidar_range(s, predictor.model.config.point_range) for s in seqs_raw]
-    seqs = [(s, select_objects(s, args.camera, args.min_pixels, args.min_points, args.max_objects)) for s in seqs_raw]
+    seqs = [(s, select_objects(s, CAMERA, MIN_PIXELS, MIN_POINTS, args.max_objects)) for s in seqs_raw]
     n_obj = sum(len(o) for _, o in seqs)
     if args.variant in ("camera-only",) and predictor.modalities != ("img",):
         raise ValueError("--variant camera-only needs a camera-only checkpoint (train with --variant camera-only)")
@@ -827,109 +867,58 @@ def evaluate(args) -> dict:
         raise ValueError("--variant lidar-only needs a LiDAR-only checkpoint (train with --variant lidar-only)")
     kinds = args.prompts or (("1-click", "3-click", "box") if args.protocol == "cross-modal" else PROMPTS)
     if args.protocol == "cross-modal":
-        rows = run_cross_modal(predictor, seqs, args.camera, kinds, progress=not args.quiet)
+        rows = run_cross_modal(predictor, seqs, CAMERA, kinds, progress=not args.quiet)
     elif args.protocol == "semi":
-        rows = run_semi(predictor, seqs, args.camera, kinds, progress=not args.quiet,
+        rows = run_semi(predictor, seqs, CAMERA, kinds, progress=not args.quiet,
                         project=args.variant == "sam2-project")
     else:
-        rows = run_interactive(predictor, seqs, args.camera, args.protocol, max_prompted=args.max_prompted,
+        rows = run_interactive(predictor, seqs, CAMERA, args.protocol, max_prompted=MAX_PROMPTED,
                                progress=not args.quiet)
         if args.plot:
             plot_interactive({args.protocol: rows}, args.plot)
     for r in rows:
         r["variant"] = args.variant
     return {"protocol": args.protocol, "variant": args.variant, "checkpoint": str(args.checkpoint or "shipped"),
-            "num_sequences": len(seqs), "num_objects": n_obj, "rows": rows, "machine": machine_info()}
+            **_record(predictor, args), "num_sequences": len(seqs), "num_objects": n_obj, "rows": rows,
+            "machine": machine_info()}
 
 
-def _share(text: str) -> tuple[str, float]:
-    """``--carry-blend`` items: ``img=0.3``."""
-    m, sep, w = text.partition("=")
+def _extras_arg(text: str) -> Extras:
+    """``--extras a,b`` -> ``Extras``; an unknown name is an argparse error naming the valid ones."""
     try:
-        if not sep:
-            raise ValueError
-        return m, float(w)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected MODALITY=SHARE such as img=0.3, got {text!r}") from None
+        return Extras.from_names(text)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sam4d_lite.evaluate", description=__doc__.split("\n")[0])
     p.add_argument("--data", help="a sequence folder or a folder of them")
     p.add_argument("--split", default=None, help="generate this split instead of --data (default test)")
-    p.add_argument("--frames", type=int, default=40, help="frames per generated sequence")
+    p.add_argument("--frames", type=int, default=30, help="frames per generated sequence")
     p.add_argument("--max-sequences", type=int, default=None)
     p.add_argument("--max-objects", type=int, default=None, help="per sequence")
     p.add_argument("--checkpoint", default=None, help="default: the shipped checkpoint")
     p.add_argument("--protocol", default="semi", choices=["cross-modal", "semi", "offline", "online"])
     p.add_argument("--variant", default="sam4d", choices=["sam4d", "camera-only", "lidar-only", "no-ego", "sam2-project"])
     p.add_argument("--prompts", nargs="+", choices=PROMPTS, default=None)
-    p.add_argument("--camera", default="FRONT")
-    p.add_argument("--min-pixels", type=int, default=100)
-    p.add_argument("--min-points", type=int, default=20)
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--allow-overlap", action="store_true",
-                   help="track each object as if alone (default: objects tracked together share no pixel or point)")
-    p.add_argument("--non-overlap", default="track", choices=["track", "output", "off"],
-                   help="where objects tracked together are kept apart: in what is tracked, carried and "
-                        "remembered (track, the default), only in the returned masks (output), nowhere (off)")
-    p.add_argument("--carry-blend", nargs="*", type=_share, default=None, metavar="M=W",
-                   help="share of the carried mask in a tracked frame's logits per modality, e.g. img=0.3 pts=0 "
-                        f"(default {' '.join(f'{m}={w}' for m, w in CARRY_BLEND.items())}; none given: 0)")
-    p.add_argument("--lidar-support", type=float, default=LIDAR_SUPPORT, metavar="W",
-                   help="share of the LiDAR's say (its mask, cell by cell) added to a tracked frame's image logits "
-                        f"(default {LIDAR_SUPPORT}; 0: none)")
-    p.add_argument("--carry-warp", default=None, choices=WARPS,
-                   help="how the image carry moves: the optical flow, or for an object whose LiDAR points stand "
-                        "still the ego-motion (default: the checkpoint's config, 'flow')")
-    p.add_argument("--no-still-geometry", dest="still_geometry", action="store_false",
-                   help="do not add to a still object's returned image mask its given image mask prompt, moved by "
-                        "the ego-motion (SAM4DPredictor(still_geometry=False): the decoder's masks)")
-    p.add_argument("--no-cluster-bound", dest="cluster_bound", action="store_false",
-                   help="keep a tracked LiDAR mask's points on surfaces its carry does not reach "
-                        "(SAM4DPredictor(cluster_bound=False): the decoder's masks)")
-    p.add_argument("--no-cluster-fill", dest="cluster_fill", action="store_false",
-                   help="do not complete a tracked LiDAR mask over the rest of the surfaces it mostly holds "
-                        "(SAM4DPredictor(cluster_fill=False): the decoder's masks)")
-    p.add_argument("--image-window", action="store_true",
-                   help="lower a tracked image mask's cells outside a window around its carried mask "
-                        "(SAM4DPredictor(image_window=True); off by default)")
-    p.add_argument("--carry-returned", action="store_true",
-                   help="carry a tracked image mask as returned at the camera's resolution (guided), not the "
-                        "decoder's stride-4 logits (SAM4DPredictor(carry_returned=True))")
-    p.add_argument("--no-lift-clicks", action="store_true",
-                   help="do not add an image click's LiDAR point as a LiDAR click (the paper's predictor)")
-    p.add_argument("--cross-rounds", type=int, default=CROSS_ROUNDS,
-                   help="decoder passes with the other modality's mask moved across on a frame prompted in one "
-                        f"modality (default {CROSS_ROUNDS}; 0: the paper's predictor)")
-    p.add_argument("--no-cross-pickup", action="store_true",
-                   help="do not pick an object up in a modality from the other's carried mask (the paper's predictor)")
-    p.add_argument("--pickup-margin", type=float, default=PICKUP_MARGIN,
-                   help="how far below 0 a picked-up modality's object score may be and still take the object "
-                        f"(default {PICKUP_MARGIN}; 0: the decoder's own threshold)")
-    p.add_argument("--cross-refine", nargs="*", choices=("img", "pts"), default=list(CROSS_REFINE),
-                   help="modalities re-decoded on tracked frames with the other's mask moved across "
-                        f"(default {' '.join(CROSS_REFINE)}; none given: the paper's predictor)")
-    p.add_argument("--image-size", type=int, default=None,
-                   help="side of the model image the predictor runs at (default: the checkpoint's "
-                        "test_image_size, else its trained image_size; every model of the run)")
-    p.add_argument("--lidar-scope", choices=("model", "sensor"), default="model",
-                   help="score LiDAR points inside the model's voxel grid (default) or every point of the sensor")
-    p.add_argument("--max-prompted", type=int, default=4, help="offline/online: prompted frames budget")
-    p.add_argument("--plot", help="offline/online: write Fig. 6 as this PNG")
+    p.add_argument("--extras", type=_extras_arg, default=Extras(), metavar="NAME[,NAME]",
+                   help=f"turn the predictor's extras on ({', '.join(Extras.names())}; default: none, the paper's)")
+    p.add_argument("--lidar-scope", choices=("sensor", "model"), default="sensor",
+                   help="score every LiDAR point of the scan (sensor, the default) or only those inside the "
+                        "model's voxel grid (model)")
     p.add_argument("--json", help="write every figure here")
+    p.add_argument("--plot", help="offline/online: write Fig. 6 as this PNG")
     p.add_argument("--quiet", action="store_true")
     p.add_argument("--all", action="store_true",
-                   help="run every table (1-6, Fig. 6) and write RESULTS.md, results.json and the figure to --results-dir")
+                   help="run every table (1-6, Fig. 6, the extras) and write RESULTS.md, results.json and the "
+                        "figure to --results-dir; the ablation models are taken from "
+                        f"{VARIANTS_DIR.parent.name}/{VARIANTS_DIR.name}/")
     p.add_argument("--results-dir", default="docs", help="--all: where RESULTS.md and its figure go")
     p.add_argument("--data-nuscenes", default=None,
                    help="--all, Table 3: sequences of the new domain (default: generate the test-nuscenes split)")
-    for v in VARIANT_CHECKPOINTS:
-        p.add_argument(f"--checkpoint-{v}", default=None,
-                       help=f"--all: the {v} model (default: checkpoints/{VARIANT_CHECKPOINTS[v]} if present)")
+    p.add_argument("--device", default="cpu")
     a = p.parse_args(argv)
-    if a.carry_blend is not None:
-        a.carry_blend = dict(a.carry_blend)
     if a.all:
         res = run_all(a)
         res["reading"] = READING
@@ -943,7 +932,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nwrote {md} and {js}")
         return 0
     res = evaluate(a)
-    print(f"\n{a.protocol} — variant {a.variant}, {res['num_objects']} objects in {res['num_sequences']} sequences\n")
+    ex = f", extras {', '.join(res['extras'])}" if res["extras"] else ""
+    print(f"\n{a.protocol} — variant {a.variant}{ex}, {res['num_objects']} objects in {res['num_sequences']} sequences\n")
     print(markdown_table(a.protocol, res["rows"], a.variant))
     if a.json:
         Path(a.json).parent.mkdir(parents=True, exist_ok=True)

@@ -5,7 +5,7 @@
     check("sine_encoding", my_sine_encoding)      # prints what passed or what is wrong
 
 Every exercise in ``notebooks/`` asks for a function that the library already has (the answer is
-the library: ``sam4d_lite.umpe.sine_encoding``, ``sam4d_lite.mcma.align_memory``,
+the library: ``sam4d_lite.modeling.umpe.sine_encoding``, ``sam4d_lite.modeling.mcma.align_memory``,
 ``sam4d_lite.metrics.boundary_f`` ...). ``check`` calls the student's function and the reference on
 the same random inputs (the first one small enough to read) and compares the outputs: first
 their structure and shapes, then their values to a tolerance. A failure names the first wrong
@@ -388,13 +388,14 @@ def _register_all() -> None:
     from data_synth.sensors import BeamModel
     from data_synth.sensors import lidar_rays as _lidar_rays
 
-    from . import geometry, metrics, sparse, train, umpe
-    from .geometry import lift, project, relative_pose
+    from . import metrics
+    from .modeling import geometry, sparse, umpe
+    from .modeling.geometry import lift, project, relative_pose
     from .guided_upsampling import box_mean
-    from .mask_carry import carry_bound, ego_sources, mask_points
-    from .mcma import align_memory as _align_memory
-    from .memory import MemoryBank, MemoryEntry
-    from .model import camera_to_model_pixels
+    from .modeling.mcma import align_memory as _align_memory
+    from .modeling.memory import MemoryBank, MemoryEntry
+    from .modeling.frame import camera_to_model_pixels
+    from .projection import ego_sources, mask_points
 
     # -- 00 tour ---------------------------------------------------------------------------------
     def iou_inputs(rng, trial):
@@ -735,6 +736,7 @@ def _register_all() -> None:
         )
     )
 
+    # ego_sources is Eq. 8 for one pixel of known depth: lift, move by the ego-motion, project.
     def ego_inputs(rng, trial):
         K, c2l = _intrinsics(rng), _camera_to_lidar(rng)
         n = 3 if trial == 0 else int(rng.integers(5, 200))
@@ -771,127 +773,6 @@ def _register_all() -> None:
         )
     )
 
-    def dilate(mask, r):
-        """A boolean mask grown by r pixels (a (2r+1)^2 max)."""
-        if r == 0:
-            return mask
-        t = torch.from_numpy(mask).float()[None, None]
-        return (torch.nn.functional.max_pool2d(t, 2 * r + 1, stride=1, padding=r)[0, 0] > 0).numpy()
-
-    def mask_points_inputs(rng, trial):
-        K, c2l = _intrinsics(rng), _camera_to_lidar(rng)
-        W, H = 256, 192
-        n, m = (12, 12) if trial == 0 else (int(rng.integers(40, 300)), int(rng.integers(50, 400)))
-        d = rng.uniform(6, 20)  # camera frame: a small object at depth d, a wall 6-12 m behind it
-        w = rng.uniform(0.3, 2.0)
-        obj = np.stack([rng.uniform(-w / 2, w / 2, n), rng.uniform(-1, 1, n), d + rng.uniform(0, 0.5, n)], 1)
-        wall = np.stack([rng.uniform(-w, w, m), rng.uniform(-1.5, 1.5, m), np.full(m, d + rng.uniform(6, 12))], 1)
-        # points behind the camera on the object's own rays: they project into its mask too
-        behind = -obj[: max(3, n // 4)] * rng.uniform(0.3, 1.0, (max(3, n // 4), 1))
-        cam = np.concatenate([obj, wall, behind])[rng.permutation(n + m + max(3, n // 4))]
-        lidar = cam @ c2l[:3, :3].T + c2l[:3, 3]
-        uv = np.floor(obj[:, :2] / obj[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]] + 0.5).astype(int)
-        ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
-        mask = np.zeros((H, W), bool)
-        mask[uv[ok, 1], uv[ok, 0]] = True
-        mask = dilate(mask, int(rng.integers(0, 3)))  # a loose mask: the wall shows through its edge
-        return (mask, torch.from_numpy(lidar), torch.from_numpy(K), torch.from_numpy(c2l)), {}
-
-    def points_in_mask(mask, points, K, c2l, front=True):
-        uv, z = project(points, K, c2l)
-        u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
-        H, W = mask.shape
-        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H) & ((z > 0.1) if front else True)
-        inside = torch.zeros(len(points), dtype=torch.bool)
-        inside[ok] = torch.as_tensor(mask)[v[ok], u[ok]]
-        return inside, z
-
-    def no_window(mask, points, K, c2l):
-        inside, _ = points_in_mask(mask, points, K, c2l)
-        return points[inside]
-
-    def behind_too(mask, points, K, c2l):
-        inside, z = points_in_mask(mask, points, K, c2l, front=False)
-        near = float(torch.quantile(z[inside], 0.1))
-        return points[inside & (z >= near - 0.5) & (z <= near + 4.0)]
-
-    register(
-        Exercise(
-            "mask_points",
-            mask_points,
-            mask_points_inputs,
-            notebook="04_mcma",
-            summary="mask_points(mask (H,W) bool, points (N,3), K, camera_to_lidar) -> (n,3): the LiDAR points "
-            "the image mask shows (projecting into it, in front of the camera, in the depth window "
-            "[z_near - 0.5, z_near + 4] m with z_near the 0.1 quantile of their depths; none if fewer than 3)",
-            mistakes=(
-                (no_window, "the wall behind the object projects into the mask too: keep only the depth window "
-                            "from 0.5 m in front of the near surface (0.1 quantile of the depths) to 4 m behind it"),
-                (behind_too, "points behind the camera (z <= 0.1) project into the image too (x / z keeps its "
-                             "value when both change sign): they are not in view, keep only z > 0.1"),
-            ),
-        )
-    )
-
-    def bound_inputs(rng, trial):
-        """A road, a tracked car and a neighbour 1-2.5 m ahead of it. The tracked mask is patchy
-        (two pieces of the car with its middle missing) and has spread onto the neighbour and the
-        road; the seeds (the carry) hold the car's back. Every third trial the seeds lie on the
-        road alone (a carry slid onto the ground): nothing may go then."""
-        n_road, n_car = (60, 150) if trial == 0 else (int(rng.integers(200, 600)), int(rng.integers(200, 500)))
-        road = np.c_[rng.uniform(-4, 12, (n_road, 2)) * [1, 0.5], rng.normal(-1.7, 0.02, n_road)]
-        gap = rng.uniform(1.0, 2.5)
-
-        def car(x):  # a body above the wheels, 4 x 1.8 x 1 m
-            return np.c_[x + rng.uniform(-2, 2, n_car), rng.uniform(-0.9, 0.9, n_car), rng.uniform(-1.3, -0.3, n_car)]
-
-        points = np.concatenate([road, car(0.0), car(4 + gap)])
-        kind = np.repeat([0, 1, 2], [n_road, n_car, n_car])  # road, car, neighbour
-        x = points[:, 0]
-        mask = ((kind == 1) & (np.abs(x) > 0.8)) | (kind == 2) | ((kind == 0) & (x > -2) & (x < 6 + gap))
-        seeds = (kind == 0) & (x < -2.5) if trial % 3 == 2 else (kind == 1) & (x < -1.2)
-        order = rng.permutation(len(points))
-        return tuple(torch.from_numpy(a[order]) for a in (mask, seeds, points.astype(np.float32))), {}
-
-    def with_the_ground(mask, seeds, points):
-        return carry_bound(mask, seeds, points, ground=-np.inf)
-
-    def mask_clusters_only(mask, seeds, points):
-        """Session 14's first try: cluster only the mask's and the seeds' own points."""
-        drop = torch.zeros_like(mask)
-        sel = np.flatnonzero((mask | seeds).numpy())
-        p = points.double().numpy()
-        z = p[:, 2]
-        sel = sel[z[sel] >= np.percentile(z[sel], 10) + 0.3]
-        if not len(sel):
-            return drop
-        lab = geometry.dbscan(p[sel], eps=0.5, min_samples=1)
-        kept = np.zeros(lab.max() + 1, bool)
-        kept[lab[seeds.numpy()[sel]]] = True
-        if kept.any():
-            drop[torch.from_numpy(sel[~kept[lab] & mask.numpy()[sel]])] = True
-        return drop
-
-    register(
-        Exercise(
-            "carry_bound",
-            carry_bound,
-            bound_inputs,
-            notebook="04_mcma",
-            summary="carry_bound(mask (N,) bool, seeds (N,) bool, points (N,3)) -> (N,) bool: the mask's points "
-            "to switch off: those on clusters (single linkage at 0.5 m) of the scan's points within 1 m "
-            "(bird's-eye box) of the mask and the seeds, less the ground (below their 10th-percentile height "
-            "+ 0.3 m), that hold no seed; nothing when no cluster holds one",
-            mistakes=(
-                (with_the_ground, "the road links every car to every other: leave the ground (below the crop's "
-                                  "10th-percentile height + 0.3 m) out of the clusters"),
-                (mask_clusters_only, "clustering only the mask's own points splits a patchy mask into pieces and "
-                                     "drops the pieces away from the seeds: cluster all the scan's points around "
-                                     "the mask, so the unmasked middle of the car links its two pieces"),
-            ),
-        )
-    )
-
     # -- 05 prompts and decoder ------------------------------------------------------------------
     def pix_inputs(rng, trial):
         n = 2 if trial == 0 else int(rng.integers(1, 50))
@@ -920,6 +801,70 @@ def _register_all() -> None:
                     "pixel centres sit at integer coordinates: pixel u covers [u - 0.5, u + 0.5], so it maps "
                     "to (u + 0.5) * s - 0.5, not u * s",
                 ),
+            ),
+        )
+    )
+
+    # mask_points: from an image mask to the LiDAR (cross-modal), with a depth window.
+    def dilate(mask, r):
+        """A boolean mask grown by r pixels (a (2r+1)^2 max)."""
+        if r == 0:
+            return mask
+        t = torch.from_numpy(mask).float()[None, None]
+        return (torch.nn.functional.max_pool2d(t, 2 * r + 1, stride=1, padding=r)[0, 0] > 0).numpy()
+
+    def mask_points_inputs(rng, trial):
+        K, c2l = _intrinsics(rng), _camera_to_lidar(rng)
+        W, H = 256, 192
+        n, m = (12, 12) if trial == 0 else (int(rng.integers(40, 300)), int(rng.integers(50, 400)))
+        d = rng.uniform(6, 20)  # camera frame: a small object at depth d, a wall 6-12 m behind it
+        w = rng.uniform(0.3, 2.0)
+        obj = np.stack([rng.uniform(-w / 2, w / 2, n), rng.uniform(-1, 1, n), d + rng.uniform(0, 0.5, n)], 1)
+        wall = np.stack([rng.uniform(-w, w, m), rng.uniform(-1.5, 1.5, m), np.full(m, d + rng.uniform(6, 12))], 1)
+        # points behind the camera on the object's own rays: they project into its mask too
+        behind = -obj[: max(3, n // 4)] * rng.uniform(0.3, 1.0, (max(3, n // 4), 1))
+        cam = np.concatenate([obj, wall, behind])[rng.permutation(n + m + max(3, n // 4))]
+        lidar = cam @ c2l[:3, :3].T + c2l[:3, 3]
+        uv = np.floor(obj[:, :2] / obj[:, 2:] * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]] + 0.5).astype(int)
+        ok = (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H)
+        mask = np.zeros((H, W), bool)
+        mask[uv[ok, 1], uv[ok, 0]] = True
+        mask = dilate(mask, int(rng.integers(0, 3)))  # a loose mask: the wall shows through its edge
+        return (mask, torch.from_numpy(lidar), torch.from_numpy(K), torch.from_numpy(c2l)), {}
+
+    def projected_into(mask, points, K, c2l, front=True):
+        """Which points project into the mask (nearest pixel), and their camera depths."""
+        uv, z = project(points, K, c2l)
+        u, v = torch.floor(uv[:, 0] + 0.5).long(), torch.floor(uv[:, 1] + 0.5).long()
+        H, W = mask.shape
+        ok = (u >= 0) & (u < W) & (v >= 0) & (v < H) & ((z > 0.1) if front else True)
+        inside = torch.zeros(len(points), dtype=torch.bool)
+        inside[ok] = torch.as_tensor(mask)[v[ok], u[ok]]
+        return inside, z
+
+    def no_window(mask, points, K, c2l):
+        inside, _ = projected_into(mask, points, K, c2l)
+        return points[inside]
+
+    def behind_too(mask, points, K, c2l):
+        inside, z = projected_into(mask, points, K, c2l, front=False)
+        near = float(torch.quantile(z[inside], 0.1))
+        return points[inside & (z >= near - 0.5) & (z <= near + 4.0)]
+
+    register(
+        Exercise(
+            "mask_points",
+            mask_points,
+            mask_points_inputs,
+            notebook="05_prompts_decoder",
+            summary="mask_points(mask (H,W) bool, points (N,3), K, camera_to_lidar) -> (n,3): the LiDAR points "
+            "the image mask shows (projecting into it, in front of the camera, in the depth window "
+            "[z_near - 0.5, z_near + 4] m with z_near the 0.1 quantile of their depths; none if fewer than 3)",
+            mistakes=(
+                (no_window, "the wall behind the object projects into the mask too: keep only the depth window "
+                            "from 0.5 m in front of the near surface (0.1 quantile of the depths) to 4 m behind it"),
+                (behind_too, "points behind the camera (z <= 0.1) project into the image too (x / z keeps its "
+                             "value when both change sign): they are not in view, keep only z > 0.1"),
             ),
         )
     )
@@ -953,6 +898,17 @@ def _register_all() -> None:
     )
 
     # -- 07 training -----------------------------------------------------------------------------
+    # The training module is imported when a loss is checked, not with the checker (it is heavy).
+    def sigmoid_focal(logits, target):
+        from .train import sigmoid_focal as reference
+
+        return reference(logits, target)
+
+    def dice(logits, target):
+        from .train import dice as reference
+
+        return reference(logits, target)
+
     def loss_inputs(rng, trial):
         shape = (1, 4) if trial == 0 else (int(rng.integers(1, 5)), int(rng.integers(2, 100)))
         logits = torch.from_numpy(rng.normal(0, 3, shape).astype(np.float32))
@@ -968,7 +924,7 @@ def _register_all() -> None:
     register(
         Exercise(
             "focal_loss",
-            train.sigmoid_focal,
+            sigmoid_focal,
             loss_inputs,
             notebook="07_training",
             rtol=1e-4,
@@ -988,7 +944,7 @@ def _register_all() -> None:
     register(
         Exercise(
             "dice_loss",
-            train.dice,
+            dice,
             loss_inputs,
             notebook="07_training",
             rtol=1e-4,

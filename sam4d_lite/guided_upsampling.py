@@ -2,22 +2,15 @@
 own edges (the guided filter of He, Sun and Tang, "Guided Image Filtering", ECCV 2010 / TPAMI 2013,
 in its colour form).
 
-**This is sam4d-lite's addition, not the paper's.** SAM2 (and so SAM4D) upsamples its low-resolution
-mask logits bilinearly to the image size; its masks come out at stride 4 of a 1024-pixel image. Ours
-come out at stride 4 of a 256-pixel one, where a car 100-300 pixels large is a few mask cells across
-and a bilinear boundary cuts its corners off. The true masks of the test split's objects of at
-least 100 pixels, taken to stride-4 logits as ``mask_to_logits`` does and back to the camera's
-resolution, overlap the originals at mean IoU 0.833 bilinearly and 0.885 guided (radius 3, eps 1e-4;
-under 300 pixels 0.727 and 0.791). The radius was chosen on the val split, end to end (semi mask
-image mIoU 52.0 bilinear, 56.3 at radius 2, 57.6 at radius 3; radius 4 was below 3). No learning:
-the filter fits, in each (2r+1)^2 window, the mask
-probability as a linear function of the pixel's colour (ridge regression, ``eps`` the ridge), and
-averages the fits of the windows covering each pixel, so a boundary that the coarse mask puts a
-pixel or two off moves to where the colour changes.
-
-It is used only for the masks the predictor returns at the camera's resolution
-(``SAM4DLite.upsample_image_logits``); training losses, the mask carry and the memory all stay at
-stride 4. ``SAM4DConfig(guided_radius=0)`` gives plain bilinear upsampling, SAM2's.
+**This is sam4d-lite's addition, not the paper's** (``extras.Extras.guided_upsampling``, off by
+default). SAM2 (and so SAM4D) upsamples its low-resolution mask logits bilinearly; its masks come
+out at stride 4 of a 1024-pixel image, ours at stride 4 of a 256-pixel one, where a car is a few
+mask cells across and a bilinear boundary cuts its corners off. No learning: the filter fits, in
+each (2r+1)^2 window, the mask probability as a linear function of the pixel's colour (ridge
+regression, ``eps`` the ridge), and averages the fits of the windows covering each pixel, so a
+boundary that the coarse mask puts a pixel or two off moves to where the colour changes. Only the
+masks the predictor returns are filtered; training, the memory and the stored results stay at
+stride 4.
 """
 
 from __future__ import annotations

@@ -145,7 +145,7 @@ def load_predictor(checkpoint: str | Path | None = None, device: str = "cpu"):
     """
     import torch
 
-    from .model import SAM4DLite
+    from .modeling.model import SAM4DLite
     from .predictor import DEFAULT_CHECKPOINT, SAM4DPredictor
 
     path = Path(checkpoint) if checkpoint else DEFAULT_CHECKPOINT

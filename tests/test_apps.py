@@ -28,7 +28,7 @@ from data_synth import SceneConfig, generate_sequence, load_sequence, save_seque
 from sam4d_lite.apps import Annotator, check_sequence_dir
 from sam4d_lite.apps.annotator import ImagePanel, pick_point
 from sam4d_lite.apps.scene_viewer import free_port
-from sam4d_lite.model import SAM4DLite
+from sam4d_lite.modeling.model import SAM4DLite
 from sam4d_lite.predictor import SAM4DPredictor
 from sam4d_lite.train import tiny_config
 

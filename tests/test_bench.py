@@ -24,13 +24,9 @@ def test_decoder_diagnostics_by_definition(capsys):
     assert r["lidar_iou_per_pass"][0] == 1.0  # pass 0 is the truth itself (per point: no resampling)
     assert 0 < r["image_iou_per_pass"][0] < 1  # the truth at stride 4, upsampled
     mem = res["memory_only"]
-    assert mem["objects"] > 0 and set(mem) == {"objects", "frame", "carry", "bank", "empty", "own"}
-    for key in ("carry", "bank", "empty", "own"):
+    assert mem["objects"] > 0 and set(mem) == {"objects", "frame", "bank", "empty", "own"}
+    for key in ("bank", "empty", "own"):
         assert all(0 <= v <= 1 for v in mem[key].values()), mem[key]
-    assert mem["carry"]["image_iou"] > 0.3 and mem["carry"]["lidar_iou"] > 0.3  # the shipped model tracks by its carry
-    carry = res["carry_ceiling"]
-    assert set(carry) == {"flow", "still"} and carry["flow"]["n"] == carry["still"]["n"] > 0
-    assert all(0 < v["mean_iou"] <= 1 and v["car"] > 0.5 for v in carry.values())  # a car's carry overlaps it
     assert '"stride4_ceiling"' in capsys.readouterr().out
 
 
@@ -76,7 +72,7 @@ def test_fingerprint_hashes_each_stage_and_tells_rounding_from_results(capsys):
     assert mod.digest([y])["sha"] != mod.digest([x])["sha"] and mod.digest([y])["abs_sum"] == 2.75
     assert mod.digest([x.reshape(2, 1)])["sha"] != mod.digest([x])["sha"]  # the shape counts
     res = mod.main(["--frames", "3"])
-    assert set(res) >= {"data", "flow", "encoders", "tracking", "packages", "machine"}
+    assert set(res) >= {"data", "encoders", "tracking", "packages", "machine"} and "flow" not in res
     assert set(res["data"]) == {"images", "depths", "instance_maps", "points", "point_labels", "poses"}
     assert res["data"]["images"]["count"] == 3 * 256 * 256 * 3  # three frames of the 256 px FRONT camera
     assert res["tracking"]["objects"] > 0 and 0 < res["tracking"]["mean_iou"] <= 1

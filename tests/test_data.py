@@ -26,7 +26,7 @@ from data_synth.classes import (
 )
 from data_synth.sequence import CameraInfo, ClassInfo, Frame, InstanceInfo, LidarInfo, Sequence
 from sam4d_lite.data import CATEGORIES, Augmentation, ClipDataset, nearest_resize
-from sam4d_lite.geometry import check_rigid, lift, project, se3_inverse
+from sam4d_lite.modeling.geometry import check_rigid, lift, project, se3_inverse
 
 W, H, S = 64, 48, 32
 MIN_PIXELS, MIN_POINTS = 20, 5

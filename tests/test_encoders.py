@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 import torch
 
-from sam4d_lite.geometry import voxelize
-from sam4d_lite.image_encoder import ImageEncoder, normalize_image
-from sam4d_lite.lidar_encoder import LidarEncoder
+from sam4d_lite.modeling.geometry import voxelize
+from sam4d_lite.modeling.image_encoder import ImageEncoder, normalize_image
+from sam4d_lite.modeling.lidar_encoder import LidarEncoder
 from sam4d_lite.utils import count_parameters
 
 RANGE = ((-8.0, 8.0), (-8.0, 8.0), (-2.0, 2.0))

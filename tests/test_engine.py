@@ -126,7 +126,7 @@ def test_keyframe_args_are_checked(seq):
 
 
 def test_model_vfm_plumbing(seq):
-    from sam4d_lite.model import SAM4DLite
+    from sam4d_lite.modeling.model import SAM4DLite
     from sam4d_lite.predictor import SAM4DPredictor
     from sam4d_lite.train import tiny_config
 

@@ -1,6 +1,8 @@
 """The evaluation command end to end on a tiny sequence with a tiny untrained checkpoint: the
 protocols run and write the fixed JSON keys; object selection and SAM2+Project by their definitions."""
 
+import hashlib
+
 import json
 
 import numpy as np
@@ -10,8 +12,9 @@ import torch
 from data_synth import SceneConfig, generate_sequence, save_sequence
 from sam4d_lite import evaluate as E
 from sam4d_lite.checkpoint import save_model
-from sam4d_lite.model import SAM4DLite
-from sam4d_lite.predictor import LIDAR_SUPPORT, SAM4DPredictor
+from sam4d_lite.extras import Extras
+from sam4d_lite.modeling.model import SAM4DLite
+from sam4d_lite.predictor import SAM4DPredictor
 from sam4d_lite.train import tiny_config
 
 KEYS = {"prompt", "prompt_modality", "image_miou", "image_jf", "image_nmp", "lidar_miou", "lidar_nmp"}
@@ -27,17 +30,26 @@ def setup(tmp_path_factory):
     return root, seq
 
 
+@pytest.fixture(autouse=True)
+def small_selection(monkeypatch):
+    """The tiny sequence's objects are small: select them with lower thresholds, prompt 2 frames."""
+    monkeypatch.setattr(E, "MIN_PIXELS", 20)
+    monkeypatch.setattr(E, "MIN_POINTS", 5)
+    monkeypatch.setattr(E, "MAX_PROMPTED", 2)
+
+
 @pytest.mark.parametrize("protocol, extra", [("semi", ["--prompts", "1-click", "box", "mask"]),
                                              ("cross-modal", ["--prompts", "1-click", "3-click"]),
-                                             ("offline", ["--max-prompted", "2"]),
-                                             ("online", ["--max-prompted", "2"])])
+                                             ("offline", []),
+                                             ("online", [])])
 def test_protocols_write_the_fixed_json(setup, protocol, extra, capsys):
     root, _ = setup
     out = root / f"{protocol}.json"
     E.main(["--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"), "--protocol", protocol,
-            "--max-objects", "2", "--min-pixels", "20", "--min-points", "5", "--json", str(out), "--quiet", *extra])
+            "--max-objects", "2", "--json", str(out), "--quiet", *extra])
     res = json.loads(out.read_text())
     assert res["rows"] and all(KEYS <= set(r) for r in res["rows"])
+    assert res["lidar_scope"] == "sensor" and res["extras"] == [] and res["num_objects"] >= 1
     for r in res["rows"]:
         for k in ("image_miou", "lidar_miou"):
             assert r[k] is None or 0 <= r[k] <= 100
@@ -87,10 +99,10 @@ def test_clicks_are_deterministic_and_inside():
     assert lab[0] == 1 and gt[int(pts[0, 1]), int(pts[0, 0])] and not pred[int(pts[0, 1]), int(pts[0, 0])]
 
 
-def test_all_writes_every_table_and_the_findings(setup, tmp_path):
-    """--all with every ablation model given (tiny, untrained): each paper table gets a section,
-    RESULTS.md lists them with the figure, and every finding is checked (True/False), none left
-    unmeasured."""
+def test_all_writes_every_table_and_the_findings(setup, tmp_path, monkeypatch):
+    """--all with every ablation model present (tiny, untrained): each paper table and the extras
+    get a section, RESULTS.md lists them with the figure, and every finding is checked
+    (True/False), none left unmeasured."""
     root, _ = setup
     ckpts = {}
     for name, kw in {"camera-only": dict(modalities=("img",)), "lidar-only": dict(modalities=("pts",)),
@@ -98,20 +110,30 @@ def test_all_writes_every_table_and_the_findings(setup, tmp_path):
         torch.manual_seed(1)
         ckpts[name] = tmp_path / f"{name}.pt"
         save_model(ckpts[name], SAM4DLite(tiny_config(**kw)))
+    monkeypatch.setattr(E, "VARIANT_CHECKPOINTS", ckpts)
     args = ["--all", "--data", str(root / "data"), "--data-nuscenes", str(root / "data"), "--checkpoint",
-            str(root / "tiny.pt"), "--max-objects", "2", "--min-pixels", "20", "--min-points", "5",
-            "--max-prompted", "2", "--results-dir", str(tmp_path / "docs"), "--quiet"]
-    for name, path in ckpts.items():
-        args += [f"--checkpoint-{name}", str(path)]
+            str(root / "tiny.pt"), "--max-objects", "2", "--results-dir", str(tmp_path / "docs"), "--quiet"]
     assert E.main(args) == 0
     md = (tmp_path / "docs" / "RESULTS.md").read_text()
-    for table in ("Table 1", "Table 2", "Table 3", "Table 4", "Table 5", "Table 6", "Fig. 6"):
+    for table in ("Table 1", "Table 2", "Table 3", "Table 4", "Table 5", "Table 6", "Fig. 6", "Beyond the paper"):
         assert f"## {table}" in md
     assert (tmp_path / "docs" / "fig6_interactive.png").stat().st_size > 1000
     res = json.loads((tmp_path / "docs" / "results.json").read_text())
+    assert res["extras"] == [] and res["predictor"]["extras"] == Extras().to_dict()
+    assert res["checkpoint_sha256"] == hashlib.sha256((root / "tiny.pt").read_bytes()).hexdigest()
     variants = {r["variant"] for r in res["sections"]["modality"]["rows"]}
     assert variants == {"sam4d", "camera-only", "lidar-only", "sam2-project"}
     assert len(res["sections"]["generalization"]["rows"]) == 2 and len(res["sections"]["resolution"]["rows"]) == 2
+    assert [r["variant"] for r in res["sections"]["ego_motion"]["rows"]] == ["no-ego", "sam4d"]
+    ext = res["sections"]["extras"]["rows"]
+    names = ["paper", *(f"paper + {n}" for n in Extras.names()), "paper + all extras"]
+    assert [r["variant"] for r in ext if r["protocol"] == "semi"] == names
+    assert {(r["variant"], r["prompt_modality"]) for r in ext if r["protocol"] == "cross-modal"} == \
+        {(n, m) for n in names for m in ("img", "pts")}
+    paper_semi = next(r for r in ext if r["variant"] == "paper" and r["protocol"] == "semi")
+    mask = next(r for r in res["sections"]["semi"]["rows"] if r["prompt"] == "mask")
+    assert all(paper_semi[k] == mask[k] for k in E.KEYS), "the paper row is the main table's own"
+    assert next(r for r in ext if r["variant"] == "paper + all extras")["extras"] == list(Extras.names())
     assert all(f["holds"] in (True, False) for f in res["findings"]), res["findings"]
     assert len(res["findings"]) >= 10
 
@@ -120,7 +142,9 @@ def test_all_writes_every_table_and_the_findings(setup, tmp_path):
 def test_interactive_objects_together_score_as_one_at_a_time(setup, mode):
     """run_interactive tracks a sequence's objects together; each object's figures must be those of
     running it alone (mIoU is a mean over objects, so the mean of the single runs) when objects do
-    not interact (``non_overlap=False``)."""
+    not interact (``non_overlap=False``), and its NMP (a count over objects and frames) the sum of
+    the single runs'. An untrained tiny model's tracked masks can all be empty (memory-only
+    tracking), so the mIoU may be 0; the NMP keeps the comparison from being vacuous."""
     _, seq = setup
     torch.manual_seed(0)
     pred = SAM4DPredictor(SAM4DLite(tiny_config()), non_overlap=False)
@@ -133,36 +157,50 @@ def test_interactive_objects_together_score_as_one_at_a_time(setup, mode):
         for key in ("image_miou", "lidar_miou"):
             vals = [a[k][key] for a in alone if a[k][key] is not None]
             assert row[key] == pytest.approx(float(np.mean(vals)), abs=0.5)
-    assert any(r["image_miou"] or r["lidar_miou"] for r in together), "all-zero scores would make this vacuous"
+        for key in ("image_nmp", "lidar_nmp"):
+            assert row[key] == sum(a[k][key] or 0 for a in alone)
+    assert any(r["image_nmp"] or r["lidar_nmp"] or r["image_miou"] or r["lidar_miou"] for r in together), \
+        "nothing scored would make this vacuous"
 
 
-def test_the_cli_hands_its_predictor_rules_on(setup, monkeypatch):
+def test_the_cli_hands_its_extras_on(setup, monkeypatch):
     root, _ = setup
-    seen = []
-    build = E.build_predictor
-
-    def spy(*args, **kwargs):
-        seen.append(kwargs)
-        return build(*args, **kwargs)
-
-    monkeypatch.setattr(E, "build_predictor", spy)
-    common = ["--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"), "--protocol", "semi",
-              "--prompts", "1-click", "--max-objects", "1", "--min-pixels", "20", "--min-points", "5", "--quiet"]
     made = []
-    monkeypatch.setattr(E, "build_predictor", lambda *a, **k: made.append(spy(*a, **k)) or made[-1])
-    E.main([*common, "--carry-blend", "img=0.5", "pts=0", "--non-overlap", "output", "--lidar-support", "0",
-            "--carry-warp", "still", "--no-still-geometry", "--no-cluster-bound", "--no-cluster-fill",
-            "--image-window"])
-    E.main([*common, "--carry-blend"])
+    build = E.build_predictor
+    monkeypatch.setattr(E, "build_predictor", lambda *a, **k: made.append(build(*a, **k)) or made[-1])
+    common = ["--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"), "--protocol", "semi",
+              "--prompts", "mask", "--max-objects", "1", "--quiet"]
+    E.main([*common, "--extras", "guided_upsampling,lift_clicks"])
     E.main(common)
-    assert seen[0]["carry_blend"] == {"img": 0.5, "pts": 0.0} and seen[0]["non_overlap"] == "output"
-    assert seen[0]["lidar_support"] == 0 and not seen[0]["still_geometry"] and seen[2]["still_geometry"]
-    assert not seen[0]["cluster_bound"] and seen[2]["cluster_bound"] and made[2].cluster_bound
-    assert not seen[0]["cluster_fill"] and seen[2]["cluster_fill"] and made[2].cluster_fill
-    assert seen[0]["image_window"] and made[0].image_window and not made[2].image_window
-    assert made[0].model.config.carry_warp == "still" and made[2].model.config.carry_warp == "flow"
-    assert seen[1]["carry_blend"] == {}  # the decoder's logits alone
-    assert seen[2]["carry_blend"] is None and seen[2]["non_overlap"] == "track"  # the predictor's defaults
-    assert seen[2]["lidar_support"] == LIDAR_SUPPORT
-    with pytest.raises(SystemExit):
-        E.main([*common, "--carry-blend", "img"])
+    assert made[0].extras == Extras(guided_upsampling=True, lift_clicks=True)
+    assert made[1].extras == Extras() and made[1].non_overlap  # the paper's predictor
+
+
+def test_a_bad_extras_name_is_a_one_line_usage_error(capsys):
+    with pytest.raises(SystemExit) as e:
+        E.main(["--extras", "guided_upsampling,bogus"])
+    assert e.value.code == 2
+    err = [line for line in capsys.readouterr().err.splitlines() if "error:" in line]
+    assert len(err) == 1 and "bogus" in err[0] and all(n in err[0] for n in Extras.names())
+
+
+def test_the_json_records_the_predictor_and_the_checkpoint(setup, tmp_path):
+    root, _ = setup
+    out = tmp_path / "semi.json"
+    E.main(["--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"), "--protocol", "semi",
+            "--prompts", "mask", "--max-objects", "1", "--extras", "memory_non_overlap", "--lidar-scope", "model",
+            "--json", str(out), "--quiet"])
+    res = json.loads(out.read_text())
+    assert res["extras"] == ["memory_non_overlap"]
+    assert res["predictor"]["non_overlap"] is True and res["predictor"]["extras"]["memory_non_overlap"] is True
+    assert res["checkpoint_sha256"] == hashlib.sha256((root / "tiny.pt").read_bytes()).hexdigest()
+    assert res["lidar_scope"] == "model" and res["num_sequences"] == 1 and res["num_objects"] == 1
+    assert {r["variant"] for r in res["rows"]} == {"sam4d"} and all(KEYS <= set(r) for r in res["rows"])
+
+
+def test_the_shipped_checkpoint_is_hashed_when_none_is_given():
+    from sam4d_lite.predictor import DEFAULT_CHECKPOINT
+
+    if not DEFAULT_CHECKPOINT.is_file():
+        pytest.skip("no shipped checkpoint in this checkout")
+    assert E.checkpoint_sha256(None) == hashlib.sha256(DEFAULT_CHECKPOINT.read_bytes()).hexdigest()

@@ -28,7 +28,6 @@ def test_the_notebooks_exercises_are_registered():
         "align_memory",
         "ego_sources",
         "mask_points",
-        "carry_bound",
         "model_pixels",
         "box_mean",
         "focal_loss",
@@ -38,6 +37,18 @@ def test_the_notebooks_exercises_are_registered():
         "memory_select",
     }
     assert expected <= set(E.EXERCISES)
+
+
+def test_each_exercise_is_set_in_its_notebook():
+    from pathlib import Path
+
+    notebooks = Path(__file__).resolve().parents[1] / "notebooks"
+    for name, ex in E.EXERCISES.items():
+        if not ex.notebook:
+            continue
+        path = notebooks / f"{ex.notebook}.py"
+        assert path.is_file(), f"exercise {name}: no notebook {path.name}"
+        assert f'check("{name}"' in path.read_text(), f"exercise {name} is not checked in {path.name}"
 
 
 @pytest.mark.parametrize("name", ALL)
@@ -121,7 +132,7 @@ def test_messages_name_shapes_values_and_missing_returns():
 
 
 def test_other_array_types_and_dtypes_are_accepted():
-    from sam4d_lite.sparse import kernel_offsets
+    from sam4d_lite.modeling.sparse import kernel_offsets
 
     assert check("kernel_offsets", lambda k: kernel_offsets(k).numpy().astype(np.float32), quiet=True)
     assert check("iou", lambda p, g: torch.tensor(E.EXERCISES["iou"].reference(p, g)), quiet=True)

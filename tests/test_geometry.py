@@ -1,4 +1,4 @@
-"""Tests of sam4d_lite.geometry: poses, projection/lifting (Eq. 2) and voxelization."""
+"""Tests of sam4d_lite.modeling.geometry: poses, projection/lifting (Eq. 2) and voxelization."""
 
 import itertools
 
@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from sam4d_lite.geometry import (
+from sam4d_lite.modeling.geometry import (
     check_rigid,
     lift,
     project,

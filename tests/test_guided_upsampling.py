@@ -73,33 +73,29 @@ def test_bad_arguments_are_named():
         GuidedFilter(img, 2, 1e-4)(torch.zeros(1, 8, 9))
 
 
-def test_model_output_masks_follow_the_image_and_radius_zero_is_bilinear():
+def test_returned_masks_follow_the_image_with_the_extra_and_are_bilinear_without():
     import torch.nn.functional as F
 
-    from sam4d_lite.model import SAM4DConfig, SAM4DLite
+    from sam4d_lite.extras import Extras
+    from sam4d_lite.modeling.frame import FrameInput
+    from sam4d_lite.modeling.model import SAM4DLite
+    from sam4d_lite.predictor import SAM4DPredictor
     from sam4d_lite.train import tiny_config
 
-    def frame_with(radius):
-        model = SAM4DLite(tiny_config(image_size=64, guided_radius=radius))
-        image = np.zeros((64, 64, 3), np.uint8)
-        image[20:44, 26:42] = (200, 60, 60)  # a red box: rows 20-43, columns 26-41
-        from sam4d_lite.model import FrameInput
-
-        fi = FrameInput(frame_idx=0, lidar_to_world=np.eye(4), points=np.random.default_rng(0).normal(size=(50, 3)) * 5,
-                        image=image, K=np.array([[64.0, 0, 32], [0, 64, 32], [0, 0, 1]]),
-                        camera_to_lidar=np.eye(4))
-        with torch.no_grad():
-            return model, model.encode_frame(fi)
-
+    model = SAM4DLite(tiny_config(image_size=64))
+    image = np.zeros((64, 64, 3), np.uint8)
+    image[20:44, 26:42] = (200, 60, 60)  # a red box: rows 20-43, columns 26-41
+    fi = FrameInput(frame_idx=0, lidar_to_world=np.eye(4), points=np.random.default_rng(0).normal(size=(50, 3)) * 5,
+                    image=image, K=np.array([[64.0, 0, 32], [0, 64, 32], [0, 0, 1]]), camera_to_lidar=np.eye(4))
+    with torch.no_grad():
+        frame = model.encode_frame(fi)
     # A coarse stride-4 mask of the box, 2 pixels too far left (columns 24-39).
     coarse = torch.full((1, 16, 16), -10.0)
     coarse[0, 5:11, 6:10] = 10.0
-    model, frame = frame_with(0)
     bilinear = F.interpolate(coarse[:, None], size=(64, 64), mode="bilinear", align_corners=False)[:, 0]
-    assert frame.guide is None and torch.equal(model.upsample_image_logits(coarse, frame), bilinear)
-    model, frame = frame_with(3)
-    assert frame.guide is not None and SAM4DConfig().guided_radius > 0
-    guided = model.upsample_image_logits(coarse, frame)
+    assert torch.equal(SAM4DPredictor(model).upsample_image_logits(coarse, frame), bilinear)
+    extras = Extras(guided_upsampling=True)
+    guided = SAM4DPredictor(model, extras=extras).upsample_image_logits(coarse, frame)
     truth = torch.zeros(64, 64, dtype=torch.bool)
     truth[20:44, 26:42] = True
 
@@ -107,14 +103,11 @@ def test_model_output_masks_follow_the_image_and_radius_zero_is_bilinear():
         return float((a & b).sum() / (a | b).sum())
 
     assert iou(guided[0] > 0, truth) > iou(bilinear[0] > 0, truth) + 0.05
-    # the logits are the filter's output, clamped, with 0 at GUIDED_THRESHOLD
-    from sam4d_lite.model import GUIDED_PROB_FLOOR, GUIDED_THRESHOLD
-
-    q = GuidedFilter(frame.guide, 3, SAM4DConfig().guided_eps)(torch.sigmoid(bilinear))
-    expect = torch.logit(q.clamp(GUIDED_PROB_FLOOR, 1 - GUIDED_PROB_FLOOR)) - torch.logit(torch.tensor(GUIDED_THRESHOLD))
-    torch.testing.assert_close(guided, expect, atol=1e-3, rtol=0)
+    # the logits are the filter's output, clamped, with 0 at p = 0.5
+    q = GuidedFilter(frame.guide, extras.guided_radius, extras.guided_eps)(torch.sigmoid(bilinear))
+    torch.testing.assert_close(guided, torch.logit(q.clamp(1e-4, 1 - 1e-4)), atol=1e-3, rtol=0)
     assert "guided_filter" in frame._cache  # the image terms are computed once per frame
-    assert model.upsample_image_logits(coarse[:0], frame).shape == (0, 64, 64)
+    assert SAM4DPredictor(model, extras=extras).upsample_image_logits(coarse[:0], frame).shape == (0, 64, 64)
 
 
 def test_filtering_around_each_mask_only_is_exact():

@@ -1,4 +1,4 @@
-"""Tests of sam4d_lite.mcma: Eq. 6-9 attention against per-object loops, padding, the lazy
+"""Tests of sam4d_lite.modeling.mcma: Eq. 6-9 attention against per-object loops, padding, the lazy
 broadcast, ego-motion alignment of memory positions (Eq. 8) and gradient flow."""
 
 from dataclasses import dataclass
@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 import torch
 
-from sam4d_lite.geometry import lift, relative_pose, se3_inverse, transform_points
-from sam4d_lite.mcma import MCMA, MemoryTokens, align_memory, encode_memory_positions
-from sam4d_lite.umpe import UMPE
+from sam4d_lite.modeling.geometry import lift, relative_pose, se3_inverse, transform_points
+from sam4d_lite.modeling.mcma import MCMA, MemoryTokens, align_memory, encode_memory_positions
+from sam4d_lite.modeling.umpe import UMPE
 
 D, MEM = 32, 16
 MODS = ("img", "pts")
@@ -326,7 +326,8 @@ def test_gradients_reach_all_parameters():
 
 
 def test_build_memory_reads_the_memory_banks_entries():
-    from sam4d_lite.memory import MemoryEntry, TokenGeometry
+    from sam4d_lite.modeling.frame import TokenGeometry
+    from sam4d_lite.modeling.memory import MemoryEntry
 
     torch.manual_seed(0)
     umpe, mcma = UMPE(d_model=D), small_mcma()
@@ -338,3 +339,64 @@ def test_build_memory_reads_the_memory_banks_entries():
     assert torch.allclose(
         mem.pos[0, :4], umpe.encode_pts(geom["pts"].xyz) + mcma.mem_tpos["pts"][0], atol=1e-6
     )
+
+
+def _attention_by_hand(attn, q_in, kv_in, q_pos=None, k_pos=None, mask=None, v_in=None):
+    """softmax(Q K^T / sqrt(d)) V written out head by head and query by query, from the module's
+    own projection weights: Q = W_q q_in (+ q_pos), K = W_k kv_in (+ k_pos), V = W_v v_in
+    (``v_in`` defaults to ``kv_in``); keys where ``mask`` is True are left out."""
+    Wq, bq = attn.q_proj.weight.double(), attn.q_proj.bias.double()
+    Wk, bk = attn.k_proj.weight.double(), attn.k_proj.bias.double()
+    Wv, bv = attn.v_proj.weight.double(), attn.v_proj.bias.double()
+    Wo, bo = attn.out_proj.weight.double(), attn.out_proj.bias.double()
+    Q = q_in.double() @ Wq.T + bq + (0 if q_pos is None else q_pos.double())
+    K = kv_in.double() @ Wk.T + bk + (0 if k_pos is None else k_pos.double())
+    V = (kv_in if v_in is None else v_in).double() @ Wv.T + bv
+    H = attn.num_heads
+    d = Q.shape[-1] // H
+    out = torch.zeros_like(Q)
+    for h in range(H):
+        sl = slice(h * d, (h + 1) * d)
+        for i in range(Q.shape[0]):
+            logits = [float(Q[i, sl] @ K[j, sl]) / d ** 0.5 for j in range(K.shape[0])]
+            keep = [j for j in range(K.shape[0]) if mask is None or not mask[j]]
+            top = max(logits[j] for j in keep)
+            w = {j: np.exp(logits[j] - top) for j in keep}
+            total = sum(w.values())
+            out[i, sl] = sum(w[j] / total * V[j, sl] for j in keep)
+    return out @ Wo.T + bo
+
+
+def test_one_layer_matches_eq_6_7_9_written_out():
+    """One MCMA layer against Eq. 6-9 with explicit softmax(QK^T/sqrt(d))V loops: Eq. 6 self-attention
+    (positions on queries and keys), Eq. 7 cross-modal attention on both modalities' F', Eq. 9
+    memory attention with the query's UMPE and the key's moved position Phi(T x') added after
+    the projections, padded memory keys ignored, then the feed-forward block."""
+    torch.manual_seed(0)
+    mcma = MCMA(d_model=D, num_layers=1, num_heads=2, mem_dim=MEM, ffn_dim=48, modalities=MODS).double().eval()
+    T = {"img": 5, "pts": 4}
+    x = {m: torch.randn(1, T[m], D, dtype=torch.float64) for m in MODS}
+    pos = {m: torch.randn(1, T[m], D, dtype=torch.float64) for m in MODS}
+    S = 6
+    mem = {m: MemoryTokens(torch.randn(1, S, MEM, dtype=torch.float64), torch.randn(1, S, D, dtype=torch.float64),
+                           torch.tensor([[False] * 4 + [True] * 2])) for m in MODS}
+    with torch.no_grad():
+        got = mcma(x, pos, mem)
+        layer = mcma.layers[0]
+        f1 = {}
+        for m in MODS:  # Eq. 6: queries and keys LN(F) + P, values LN(F)
+            a, h = layer[m].self_attn, layer[m].norm_self(x[m][0])
+            f1[m] = x[m][0] + _attention_by_hand(a, h + pos[m][0], h + pos[m][0], v_in=h)
+        f2 = {}
+        for m in MODS:  # Eq. 7: queries LN(F'_m) + P_m, keys LN(F'_o) + P_o, values LN(F'_o)
+            o = "pts" if m == "img" else "img"
+            blk = layer[m]
+            kv = blk.norm_cross_kv(f1[o])
+            f2[m] = f1[m] + _attention_by_hand(blk.cross_attn, blk.norm_cross_q(f1[m]) + pos[m][0], kv + pos[o][0],
+                                               v_in=kv)
+        for m in MODS:  # Eq. 9 by hand, then the FFN and the final norm
+            blk = layer[m]
+            f3 = f2[m] + _attention_by_hand(blk.mem_attn, blk.norm_mem(f2[m]), mem[m].feats[0], q_pos=pos[m][0],
+                                            k_pos=mem[m].pos[0], mask=mem[m].key_padding_mask[0])
+            f4 = f3 + blk.ffn(blk.norm_ffn(f3))
+            torch.testing.assert_close(got[m][0], mcma.final_norm[m](f4), atol=1e-9, rtol=1e-9)

@@ -5,8 +5,9 @@ import pytest
 import torch
 
 from data_synth import SceneConfig, generate_sequence
-from sam4d_lite.model import FrameInput, SAM4DConfig, SAM4DLite, build_sam4d
-from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
+from sam4d_lite.modeling.frame import FrameInput
+from sam4d_lite.modeling.model import SAM4DConfig, SAM4DLite, build_sam4d
+from sam4d_lite.modeling.prompts import ModalityPrompt, ObjectPrompt
 from sam4d_lite.train import tiny_config
 
 
@@ -56,7 +57,7 @@ def test_prompt_in_one_modality_gives_both_and_placeholder_is_used(seq):
 def test_image_click_and_lidar_point_share_positional_space(seq):
     """The prompt encoder gives an image click lifted at the right depth the same shared-MLP term
     as the LiDAR point it sees (UMPE, Eq. 3 and 5)."""
-    from sam4d_lite.geometry import project
+    from sam4d_lite.modeling.geometry import project
 
     model = SAM4DLite(tiny_config()).eval()
     with torch.no_grad():
@@ -66,7 +67,7 @@ def test_image_click_and_lidar_point_share_positional_space(seq):
         d = float(bins[3])
         # a point straight ahead of the camera at bin 3's depth
         uv = torch.tensor([[cam.image_size / 2, cam.image_size / 2]], dtype=torch.float64)
-        from sam4d_lite.geometry import lift
+        from sam4d_lite.modeling.geometry import lift
 
         xyz = lift(uv, torch.tensor([d], dtype=torch.float64), cam.K.double(), cam.camera_to_lidar.double()).float()
         uv_back, z = project(xyz.double(), cam.K.double(), cam.camera_to_lidar.double())
@@ -103,7 +104,7 @@ def test_config_validation_and_parameter_counts():
 
 
 def test_lidar_box_prompt_lifts_bev_corners(seq):
-    from sam4d_lite.prompt_encoder import lidar_box_corners
+    from sam4d_lite.modeling.prompt_encoder import lidar_box_corners
 
     pts = torch.tensor([[0.0, 0.0, -1.0], [1.0, 1.0, 0.5], [5.0, 5.0, 3.0]])
     c = lidar_box_corners(torch.tensor([[-0.5, -0.5], [1.5, 1.5]]), pts)
@@ -115,7 +116,7 @@ def test_lidar_box_prompt_lifts_bev_corners(seq):
 def test_a_given_image_mask_becomes_cells_by_their_covered_fraction():
     from types import SimpleNamespace
 
-    from sam4d_lite.model import MASK_CELL_COVER, mask_to_logits
+    from sam4d_lite.modeling.model import MASK_CELL_COVER, mask_to_logits
 
     rng = np.random.default_rng(0)
     mask = torch.zeros(64, 64)
@@ -126,8 +127,9 @@ def test_a_given_image_mask_becomes_cells_by_their_covered_fraction():
     frame = SimpleNamespace(image=SimpleNamespace(s4=torch.zeros(1, 1, 16, 16)), points=torch.zeros(1, 3))
     logits = mask_to_logits("img", mask, frame)
     cover = mask.numpy().reshape(16, 4, 16, 4).mean(axis=(1, 3))  # the definition: each cell's covered fraction
-    np.testing.assert_array_equal(logits.numpy() > 0, cover >= MASK_CELL_COVER)
-    assert (logits[:, 1] > 0).all() and (logits[:, 5] > 0).all() and not (logits[:, 10] > 0).all()
+    np.testing.assert_array_equal(logits.numpy() > 0, cover > MASK_CELL_COVER)
+    np.testing.assert_allclose(logits.numpy(), (cover - MASK_CELL_COVER) * 20.0, atol=1e-5)
+    assert (logits[:, 1] > 0).all() and not (logits[:, 10] > 0).all()
     np.testing.assert_array_equal(mask_to_logits("pts", torch.tensor([1.0, 0.0]), frame).numpy(), [10.0, -10.0])
 
 
@@ -135,7 +137,7 @@ def test_field_priors_match_their_written_definition():
     """MaskDecoder.field_priors never forms the unit embeddings; against the formula written out
     (gains on the fields + gained cosine similarity to the weighted mean unit embedding), values
     and gradients, with an object that has no positive field (its prototype term is 0)."""
-    from sam4d_lite.mask_decoder import MaskDecoder
+    from sam4d_lite.modeling.mask_decoder import MaskDecoder
 
     torch.manual_seed(0)
     dec = MaskDecoder(d_model=32, modalities=("pts",))
@@ -185,109 +187,3 @@ def test_recomputed_mask_heads_give_the_same_gradients(seq):
         torch.testing.assert_close(grads[1][k], grads[0][k], rtol=1e-3, atol=1e-4, msg=lambda s, k=k: f"{k}: {s}")
 
 
-def test_the_object_score_reads_its_own_masks_peak_and_area(seq):
-    """MaskDecoder.mask_evidence (score_from_mask): per object, the peak logit over every
-    candidate and element (clamped to +-20, over 10) and the candidates' mean log(1 + summed
-    sigmoid) (over 5), checked against a plain loop. Its projection starts at zero (a model
-    trained without it is unchanged), enters only the score head's input, and the score's gradient
-    does not reach the masks' hypernetworks."""
-    from sam4d_lite.checkpoint import config_from_dict
-    from sam4d_lite.mask_decoder import MaskDecoder
-
-    g = torch.Generator().manual_seed(0)
-    logits = torch.randn(3, 2, 5, 7, generator=g) * 12
-    logits[2] = -30.0  # an empty mask, under the clamp
-    got = MaskDecoder.mask_evidence(logits)
-    for b in range(3):
-        peak = max(float(v) for v in logits[b].flatten())
-        areas = [sum(1 / (1 + np.exp(-float(v))) for v in logits[b, k].flatten()) for k in range(2)]
-        want = [min(max(peak, -20), 20) / 10, np.mean([np.log1p(a) for a in areas]) / 5]
-        np.testing.assert_allclose(got[b].numpy(), want, rtol=1e-5, atol=1e-6)
-    assert got[2, 0] == -2.0
-
-    torch.manual_seed(0)
-    model = SAM4DLite(tiny_config(score_from_mask=True)).eval()
-    dec = model.mask_decoder
-    f0 = model.encode_frame(FrameInput.from_sequence(seq, 0))
-    inst = seq.frames[0].point_instance
-    ids, counts = np.unique(inst[inst > 0], return_counts=True)
-    gt = torch.from_numpy(inst == ids[counts.argmax()]).float()
-    prompts = [ObjectPrompt({"pts": ModalityPrompt(mask=gt)}), ObjectPrompt({"pts": ModalityPrompt(mask=0 * gt)})]
-    with torch.no_grad():
-        cond = model.condition(f0, [[], []])
-        for lin in dec.mask_evidence_proj.values():  # zero at init
-            assert not lin.weight.any() and not lin.bias.any()
-        seen = []
-        hook = dec.score_head["pts"].register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
-        plain = model.decode(f0, prompts, cond, multimask=True)
-        for lin in dec.mask_evidence_proj.values():
-            torch.nn.init.normal_(lin.weight)
-        out = model.decode(f0, prompts, cond, multimask=True)
-        hook.remove()
-        ev = MaskDecoder.mask_evidence(out.all_masks["pts"])
-        torch.testing.assert_close(seen[1], seen[0] + dec.mask_evidence_proj["pts"](ev))
-        torch.testing.assert_close(out.all_masks["pts"], plain.all_masks["pts"])
-        assert (out.object_score["pts"] - plain.object_score["pts"]).abs().min() > 1e-4
-    # Gradient stopped: the score's loss reaches the score head and the projection, not the
-    # hypernetworks that make the masks it reads.
-    model.zero_grad()
-    model.decode(f0, prompts, cond, multimask=True).object_score["pts"].sum().backward()
-    assert dec.mask_evidence_proj["pts"].weight.grad.abs().sum() > 0
-    assert all(p.grad is None or not p.grad.any() for p in dec.hyper.parameters())
-    # A checkpoint written before the switch existed (session 5's shipped one) was trained without it.
-    cfg = model.config.to_dict()
-    del cfg["score_from_mask"]
-    assert SAM4DLite(config_from_dict(cfg)).mask_decoder.mask_evidence_proj is None
-
-
-def test_the_object_score_reads_the_prompt_fields_token_sums(seq):
-    """MaskDecoder.score_evidence: the score token gets a projection of log(1 + the prompt fields
-    summed over the stride-16 tokens), each token holding the mean of its points / cells. Checked
-    against a plain loop over the LiDAR voxels and the image's 4x4 cell blocks; the score head then
-    sees the decoder's score token plus exactly that projection, and the masks do not move."""
-    from sam4d_lite.checkpoint import config_from_dict
-    from sam4d_lite.prompt_fields import MASK, NUM_FIELDS, prompt_fields
-
-    torch.manual_seed(0)
-    model = SAM4DLite(tiny_config(score_evidence=True)).eval()
-    dec = model.mask_decoder
-    with torch.no_grad():
-        f0 = model.encode_frame(FrameInput.from_sequence(seq, 0))
-        inst = seq.frames[0].point_instance
-        ids, counts = np.unique(inst[inst > 0], return_counts=True)
-        gt = torch.from_numpy(inst == ids[counts.argmax()]).float()
-        prompts = [ObjectPrompt({"pts": ModalityPrompt(mask=gt)}), ObjectPrompt({"pts": ModalityPrompt(mask=0 * gt)})]
-        fields = prompt_fields(prompts, f0, model.modalities)
-        # The reference: token means by a loop, then summed.
-        lid = f0.lidar
-        expect_pts = torch.zeros(2, NUM_FIELDS)
-        for v in range(lid.s16.num_voxels):
-            rows = torch.nonzero(lid.point_valid & (lid.point_to_s16 == v)).flatten()
-            if len(rows):
-                expect_pts += fields["pts"][:, rows].mean(1)
-        h4, w4 = f0.image.s4.shape[-2:]
-        grid = fields["img"].reshape(2, h4, w4, NUM_FIELDS)
-        expect_img = sum(grid[:, i:i + 4, j:j + 4].mean((1, 2)) for i in range(0, h4, 4) for j in range(0, w4, 4))
-        assert expect_pts[0, MASK] > 1 and expect_pts[1, MASK] == 0
-        for lin in dec.evidence_proj.values():  # zero at init: a model trained without it is unchanged
-            assert not lin.weight.any() and not lin.bias.any()
-            torch.nn.init.normal_(lin.weight)
-        ev = dec.score_evidence(fields, f0)
-        torch.testing.assert_close(ev["pts"], dec.evidence_proj["pts"](torch.log1p(expect_pts)))
-        torch.testing.assert_close(ev["img"], dec.evidence_proj["img"](torch.log1p(expect_img)))
-        # Only the score moves: its head's input is the token of the plain decoder plus the projection.
-        seen = []
-        hook = dec.score_head["pts"].register_forward_pre_hook(lambda mod, args: seen.append(args[0].clone()))
-        cond = model.condition(f0, [[], []])
-        out = model.decode(f0, prompts, cond)
-        for lin in dec.evidence_proj.values():
-            torch.nn.init.zeros_(lin.weight)
-        plain = model.decode(f0, prompts, cond)
-        hook.remove()
-        torch.testing.assert_close(seen[0], seen[1] + ev["pts"])
-        torch.testing.assert_close(out.masks["pts"], plain.masks["pts"])
-        assert (out.object_score["pts"][0] - out.object_score["pts"][1]).abs() > 1e-3
-    # A checkpoint written before the switch existed (session 5's shipped one) was trained without it.
-    cfg = model.config.to_dict()
-    del cfg["score_evidence"]
-    assert SAM4DLite(config_from_dict(cfg)).mask_decoder.evidence_proj is None

@@ -4,10 +4,11 @@ import pytest
 import torch
 
 from data_synth import SceneConfig, generate_sequence
-from sam4d_lite.geometry import project
-from sam4d_lite.model import FrameInput, SAM4DLite
-from sam4d_lite.prompt_fields import MASK, object_fields
-from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
+from sam4d_lite.modeling.geometry import project
+from sam4d_lite.modeling.frame import FrameInput
+from sam4d_lite.modeling.model import SAM4DLite
+from sam4d_lite.modeling.prompt_fields import MASK, object_fields
+from sam4d_lite.modeling.prompts import ModalityPrompt, ObjectPrompt
 from sam4d_lite.train import tiny_config
 
 
@@ -78,7 +79,7 @@ def test_click_gaussian_peaks_at_the_click(frame):
 def test_a_batch_of_objects_gets_the_fields_each_object_gets_alone(frame):
     """prompt_fields batches every object's mask prompts (per modality and resolution): the same
     fields as each object alone, whatever mix of prompt kinds and mask resolutions the batch holds."""
-    from sam4d_lite.prompt_fields import prompt_fields
+    from sam4d_lite.modeling.prompt_fields import prompt_fields
 
     frame, model = frame
     h4, w4 = frame.image.s4.shape[-2:]

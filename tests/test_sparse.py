@@ -4,8 +4,8 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from sam4d_lite import sparse
-from sam4d_lite.sparse import (
+from sam4d_lite.modeling import sparse
+from sam4d_lite.modeling.sparse import (
     SparseConv3d,
     SparseConvTranspose3d,
     SparseLayerNorm,

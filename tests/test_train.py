@@ -1,4 +1,5 @@
-"""Training: prompt simulation, losses, the loop (loss goes down, resume is exact, DDP keeps ranks equal)."""
+"""Training: prompt simulation, losses, the loop (loss goes down, resume is exact, DDP keeps ranks equal),
+recipes and the command line."""
 
 import os
 import platform
@@ -13,7 +14,7 @@ import torch
 from data_synth import SceneConfig, generate_sequence, save_sequence
 from sam4d_lite import train as T
 from sam4d_lite.data import ClipDataset
-from sam4d_lite.model import SAM4DLite
+from sam4d_lite.modeling.model import SAM4DLite
 
 
 @pytest.fixture(scope="module")
@@ -108,7 +109,7 @@ def test_resume_equals_uninterrupted(seq_dir, tmp_path):
 
 
 def test_weight_average_is_the_mean_then_the_decayed_sum_of_each_steps_weights_and_survives_resume(seq_dir, tmp_path):
-    """--ema 0.6 over 4 steps: the mean of w1, w2, then two decays of 0.6, so OUT/ema.pt holds
+    """ema 0.6 over 4 steps: the mean of w1, w2, then two decays of 0.6, so OUT/ema.pt holds
     0.18 w1 + 0.18 w2 + 0.24 w3 + 0.4 w4 (w_t: the weights after step t, from checkpoints taken one
     step at a time, each a resume; the start's weights have no share); an uninterrupted run's
     average is the same, and last.pt keeps the raw weights."""
@@ -118,9 +119,9 @@ def test_weight_average_is_the_mean_then_the_decayed_sum_of_each_steps_weights_a
     tc = tiny_train_config(ckpt_every=1, ema=0.6)
     w = [None]
     for t in range(4):
-        T.train(tc, tmp_path / "steps", resume=t > 0, stop_after=1, check_scores=False, **kw)
+        T.train(tc, tmp_path / "steps", resume=t > 0, stop_after=1, **kw)
         w.append(load_checkpoint(tmp_path / "steps" / "last.pt")["model"])
-    T.train(tc, tmp_path / "full", check_scores=False, **kw)
+    T.train(tc, tmp_path / "full", **kw)
     for run in ("steps", "full"):
         avg = load_checkpoint(tmp_path / run / "ema.pt")
         assert avg["ema_decay"] == 0.6 and avg["step"] == 4
@@ -134,7 +135,7 @@ def test_weight_average_is_the_mean_then_the_decayed_sum_of_each_steps_weights_a
     assert all(torch.equal(last[k], w[4][k]) for k in last), "last.pt keeps the raw weights"
     assert any(not torch.equal(avg["model"][k], last[k]) for k in last)
     T.train(tiny_train_config(), tmp_path / "plain", stop_after=2, **kw)
-    with pytest.raises(ValueError, match="--resume with --ema"):
+    with pytest.raises(ValueError, match="without a weight average"):
         T.train(tc, tmp_path / "plain", resume=True, **kw)
 
 
@@ -146,8 +147,7 @@ def test_export_ships_two_stages_as_one_run(seq_dir, tmp_path):
 
     from sam4d_lite.checkpoint import load_checkpoint, load_model
 
-    kw = dict(data=str(seq_dir), model_config=T.tiny_config(image_size=64), rerun=False, progress=False,
-              check_scores=False)
+    kw = dict(data=str(seq_dir), model_config=T.tiny_config(image_size=64), rerun=False, progress=False)
     T.train(tiny_train_config(steps=3), tmp_path / "s1", **kw)
     T.train(tiny_train_config(steps=2, ema=0.5), tmp_path / "s2", init=tmp_path / "s1" / "last.pt", **kw)
     path = T.export_checkpoint(tmp_path / "s2", tmp_path / "ship", weights="ema.pt", earlier=[tmp_path / "s1"],
@@ -172,6 +172,129 @@ def test_export_ships_two_stages_as_one_run(seq_dir, tmp_path):
         T.export_checkpoint(tmp_path / "s2", tmp_path / "ship", earlier=[tmp_path])
 
 
+def test_tracked_frames_are_decoded_from_memory_alone_and_teacher_forcing_writes_the_truth(seq_dir, monkeypatch):
+    """A tracked frame is decoded with no prompt for any object, as at inference; with
+    teacher_forcing 1 its memory is written from the frame's true masks, without it from the output."""
+    torch.manual_seed(0)
+    model = SAM4DLite(T.tiny_config(image_size=64))
+    clip = ClipDataset([seq_dir], clip_len=4, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
+    f = [cf.input.frame_idx for cf in clip.frames]
+    track, encode = model.track_step, model.encode_memory
+    calls, memories = [], []
+    monkeypatch.setattr(model, "track_step", lambda feats, prompts, *a, **k:
+                        calls.append((feats.frame_idx, prompts)) or track(feats, prompts, *a, **k))
+    monkeypatch.setattr(model, "encode_memory", lambda feats, out, is_prompted, masks=None:
+                        memories.append((feats.frame_idx, masks)) or encode(feats, out, is_prompted, masks))
+    for forcing in (1.0, 0.0):
+        calls.clear(), memories.clear()
+        sim = T.SimConfig(second_prompt_prob=0.0, correct_prob=0.0, teacher_forcing=forcing)
+        with torch.no_grad():
+            T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
+        assert [i for i, _ in calls] == f and [i for i, _ in memories] == f[:-1], "the last memory is never read"
+        assert all(pr is None for _, prompts in calls[1:] for pr in prompts), "tracked frames get no prompt"
+        for cf, (_, masks) in zip(clip.frames[1:-1], memories[1:]):
+            if forcing:
+                assert torch.equal(masks["pts"] > 0, cf.pts_gt), "the memory holds the true LiDAR masks"
+                assert masks["img"].shape[-2:] == (16, 16)  # the truth at the decoder's stride 4
+            else:
+                assert masks is None
+
+
+# ---------------------------------------------------------------------------------- recipes and the command line
+
+
+def test_every_recipe_builds_and_overrides_reach_their_stages():
+    for name in T.RECIPES:
+        assert all(isinstance(tc, T.TrainConfig) for tc in T.recipe_configs(name))
+    s1, s2 = T.recipe_configs("lite-v2")  # the shipped checkpoint's recipe
+    assert (s1.model, s1.steps, s1.clip_len, s1.curriculum, s1.max_objects, s1.lr, s1.pct_start, s1.decode_points,
+            s1.recompute_heads, s1.ema) == ("lite", 500, 1, 0.0, 24, 3e-3, 0.1, 0.5, False, 0.0)
+    assert (s2.steps, s2.clip_len, s2.curriculum, s2.max_objects, s2.lr, s2.pct_start, s2.seed, s2.decode_points,
+            s2.recompute_heads, s2.ema, s2.sim.teacher_forcing, s2.num_sequences) == \
+        (750, 6, 0.2, 8, 2e-3, 0.1, 1, 0.5, False, 0.99, 1.0, 48)
+    a, b = T.recipe_configs("lite-v2", ["seed=7", "stage2.sim.teacher_forcing=0.5", "stage1.recompute_heads=true",
+                                        "sim.first_prompt_probs=1,0,0", "weights.depth=0"])
+    assert (a.seed, b.seed) == (7, 7) and (a.sim.teacher_forcing, b.sim.teacher_forcing) == (0.0, 0.5)
+    assert (a.recompute_heads, b.recompute_heads) == (True, False)
+    assert a.sim.first_prompt_probs == b.sim.first_prompt_probs == (1.0, 0.0, 0.0) and b.weights.depth == 0.0
+
+
+@pytest.mark.parametrize("item, named", [("stepz=3", "unknown key 'stepz'"), ("steps=many", "steps takes an integer"),
+                                         ("recompute_heads=maybe", "true or false"), ("stage3.lr=1e-3", "stage3"),
+                                         ("sim.teacher_forcing=2", "TrainConfig.sim.teacher_forcing must be")])
+def test_a_bad_set_is_a_one_line_error(tmp_path, capsys, item, named):
+    with pytest.raises(SystemExit) as e:
+        T.main(["--recipe", "tiny", "--out", str(tmp_path / "run"), "--set", item])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert e.value.code == 2 and len(err) == 1 and named in err[0], err
+    assert not (tmp_path / "run").exists(), "nothing is written"
+
+
+@pytest.fixture(scope="module")
+def tiny_recipe(seq_dir, tmp_path_factory):
+    """The two-stage tiny recipe, once, through the command line; stage 2 at a vanishing learning
+    rate, so that its weights stay where it started."""
+    out = tmp_path_factory.mktemp("recipe") / "run"
+    args = ["--recipe", "tiny", "--out", str(out), "--data", str(seq_dir), "--no-rerun",
+            "--set", "stage2.lr=1e-9", "--set", "stage2.sim.correct_clicks=2"]
+    T.main(args)
+    return out, args
+
+
+def test_a_two_stage_recipe_starts_its_second_stage_from_the_first(tiny_recipe):
+    import json
+
+    from sam4d_lite.checkpoint import load_checkpoint
+
+    out, _ = tiny_recipe
+    s1, s2 = (load_checkpoint(out / s / "last.pt") for s in ("stage1", "stage2"))
+    assert s1["step"] == s2["step"] == 2 and (out / "stage2" / "ema.pt").is_file()
+    torch.manual_seed(1)  # what stage 2 (seed 1) would have started from on its own
+    fresh = SAM4DLite(T.tiny_config(image_size=64)).state_dict()
+    assert any(not torch.allclose(s1["model"][k], fresh[k]) for k in fresh)
+    for k, v in s2["model"].items():
+        torch.testing.assert_close(v, s1["model"][k], atol=1e-6, rtol=0, msg=k)
+    for k, st in enumerate((s1, s2), 1):
+        assert (st["recipe"], st["stage"], st["overrides"]) == ("tiny", k, ["stage2.lr=1e-9", "stage2.sim.correct_clicks=2"])
+    assert s1["init"] is None and s2["init"] == str(out / "stage1" / "last.pt")
+    assert (s1["train_config"]["sim"]["correct_clicks"], s2["train_config"]["sim"]["correct_clicks"]) == (1, 2)
+    summary = json.loads((out / "training.json").read_text())
+    assert summary["recipe"] == "tiny" and [s["steps"] for s in summary["stages"]] == [2, 2]
+    assert summary["train_seconds"] == pytest.approx(s1["train_seconds"] + s2["train_seconds"], abs=0.1)
+    assert summary["stages"][1]["train_config"]["lr"] == 1e-9
+
+
+def test_running_a_recipe_again_skips_its_finished_stages(tiny_recipe, tmp_path, capsys):
+    import shutil
+
+    from sam4d_lite.checkpoint import load_checkpoint
+
+    out, args = tiny_recipe
+    capsys.readouterr()
+    files = {p: p.read_bytes() for p in out.rglob("*.pt")}
+    T.main(args)
+    assert capsys.readouterr().out.count("skipped") == 2
+    assert {p: p.read_bytes() for p in out.rglob("*.pt")} == files, "nothing is trained again"
+    # killed between the stages: stage 1 is skipped, stage 2 trained from it as before
+    cut = tmp_path / "cut"
+    shutil.copytree(out, cut)
+    shutil.rmtree(cut / "stage2")
+    T.main([*args[:3], str(cut), *args[4:]])
+    assert capsys.readouterr().out.count("skipped") == 1
+    assert (cut / "stage1" / "last.pt").read_bytes() == files[out / "stage1" / "last.pt"]
+    a, b = (load_checkpoint(d / "stage2" / "last.pt")["model"] for d in (out, cut))
+    for k in a:
+        torch.testing.assert_close(b[k], a[k], msg=k)
+    # another config over a finished run, or --resume of nothing: a one-line error, nothing written
+    for extra, named in ((["--set", "seed=5"], "another config"), (["--resume"], "no run to continue")):
+        target = cut if extra[0] == "--set" else tmp_path / "empty"
+        with pytest.raises(SystemExit) as e:
+            T.main([*args[:3], str(target), *args[4:], *extra])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert e.value.code == 2 and len(err) == 1 and named in err[0], err
+    assert not (tmp_path / "empty").exists()
+
+
 def _free_port():
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -191,7 +314,7 @@ def _ddp_worker(rank, world, port, seq_dir, out, freeze=False):
 
 @pytest.mark.parametrize("freeze", [False, True], ids=["all", "frozen-encoders"])
 def test_ddp_two_gloo_ranks_hold_the_same_weights(seq_dir, tmp_path, freeze):
-    """Both ranks end equal; with --freeze-encoders the encoders end exactly as they were built,
+    """Both ranks end equal; with freeze_encoders the encoders end exactly as they were built,
     though every rank's gradients are averaged (a zero gradient would move them by weight decay)."""
     import torch.multiprocessing as mp
 
@@ -216,7 +339,7 @@ def test_half_checkpoint_and_variant_init_from_the_full_model(tmp_path):
     """Ablation models ship as float16 and load back as float32; a camera-only model started from
     the full one takes every shared tensor as is and reports the rest as fresh."""
     from sam4d_lite.checkpoint import load_matching, load_model, save_model
-    from sam4d_lite.model import SAM4DLite, build_sam4d
+    from sam4d_lite.modeling.model import SAM4DLite, build_sam4d
 
     torch.manual_seed(0)
     full = SAM4DLite(T.tiny_config())
@@ -246,7 +369,7 @@ def test_init_at_another_image_side_resizes_the_position_embedding():
     from dataclasses import replace
 
     from sam4d_lite.checkpoint import load_matching
-    from sam4d_lite.model import SAM4DLite
+    from sam4d_lite.modeling.model import SAM4DLite
 
     torch.manual_seed(0)
     small = SAM4DLite(T.tiny_config()).eval()
@@ -261,74 +384,11 @@ def test_init_at_another_image_side_resizes_the_position_embedding():
         torch.testing.assert_close(getattr(b, name), getattr(a, name), msg=name)
 
 
-def test_drop_carry_empties_one_modality_of_two():
-    import numpy as np
-    import torch
-
-    from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
-    from sam4d_lite.train import drop_carry
-
-    prompts = [ObjectPrompt({"img": ModalityPrompt(mask=torch.ones(4, 4)), "pts": ModalityPrompt(mask=torch.ones(9))})
-               for _ in range(20)] + [ObjectPrompt({"pts": ModalityPrompt(mask=torch.ones(9))})]
-    dropped = drop_carry(prompts, np.random.default_rng(0), 1.0)
-    for pr in dropped[:-1]:
-        empty = [m for m, mp in pr.by_modality.items() if not mp.mask.any()]
-        assert len(empty) == 1 and pr.by_modality[{"img": "pts", "pts": "img"}[empty[0]]].mask.all()
-    assert {m for pr in dropped[:-1] for m, mp in pr.by_modality.items() if not mp.mask.any()} == {"img", "pts"}
-    assert dropped[-1].by_modality["pts"].mask.all()  # one modality: nothing to drop
-    assert prompts[0].by_modality["img"].mask.all()  # the inputs are left alone
-    assert drop_carry(prompts, np.random.default_rng(0), 0.0) is prompts
-    # carry_none withholds whole carries, about p_none of them, and only those
-    kept = drop_carry(prompts * 10, np.random.default_rng(1), 0.0, p_none=0.3)
-    assert 0.2 < sum(pr is None for pr in kept) / len(kept) < 0.4
-    assert all(pr is None or pr is q for pr, q in zip(kept, prompts * 10))
-    assert drop_carry(prompts, np.random.default_rng(0), 0.0, p_none=1.0) == [None] * len(prompts)
-
-
-def test_jitter_carry_moves_and_scales_the_image_mask_about_its_centroid():
-    import numpy as np
-    import torch
-
-    from sam4d_lite.prompts import ModalityPrompt, ObjectPrompt
-    from sam4d_lite.train import jitter_carry
-
-    m = torch.zeros(64, 64)
-    m[20:36, 24:32] = 1.0  # 16 rows x 8 columns, far from the borders
-    lidar = torch.rand(9)
-    prompts = [ObjectPrompt({"img": ModalityPrompt(mask=m), "pts": ModalityPrompt(mask=lidar)})]
-
-    def centroid(x):
-        ys, xs = torch.meshgrid(torch.arange(64.0), torch.arange(64.0), indexing="ij")
-        return float((x * ys).sum() / x.sum()), float((x * xs).sum() / x.sum())
-
-    # No shift, no scale: the mask comes back as it was (grid_sample at the cell centres).
-    same = jitter_carry(prompts, np.random.default_rng(0), 1.0, 0.0, 0.0)[0]
-    torch.testing.assert_close(same.by_modality["img"].mask, m, atol=1e-5, rtol=0)
-    for seed in range(5):
-        out = jitter_carry(prompts, np.random.default_rng(seed), 1.0, 0.2, 0.2)[0]
-        moved = out.by_modality["img"].mask
-        # The same draws as jitter_carry: the gate, the scale, the two shifts (fractions of 4 std).
-        rng = np.random.default_rng(seed)
-        rng.random()
-        s = 1.0 + rng.uniform(-0.2, 0.2)
-        fx, fy = rng.uniform(-0.2, 0.2, 2)
-        std_y, std_x = np.sqrt((16**2 - 1) / 12), np.sqrt((8**2 - 1) / 12)  # of a uniform block of cells
-        cy, cx = centroid(moved)
-        assert abs(cy - (27.5 + fy * 4 * std_y)) < 0.05 and abs(cx - (27.5 + fx * 4 * std_x)) < 0.05
-        assert abs(float(moved.sum()) / float(m.sum()) - s * s) < 0.06  # area scales by s^2
-        assert out.by_modality["pts"].mask is lidar  # the LiDAR carry is left alone
-    assert prompts[0].by_modality["img"].mask is m  # the inputs are left alone
-    # Nothing to move: no carry, an empty image carry, p = 0
-    empty = ObjectPrompt({"img": ModalityPrompt(mask=torch.zeros(64, 64))})
-    assert jitter_carry([None, empty], np.random.default_rng(0), 1.0) == [None, empty]
-    assert jitter_carry(prompts, np.random.default_rng(0), 0.0) is prompts
-
-
 def _pts_step(present: bool, logits: torch.Tensor, gt: torch.Tensor, iou_pred: torch.Tensor):
     """step_loss on one LiDAR object with the given candidates (1, K, N), by hand-made inputs."""
     from types import SimpleNamespace
 
-    from sam4d_lite.model import TrackOutput
+    from sam4d_lite.modeling.frame import TrackOutput
 
     model = SimpleNamespace(modalities=("pts",), config=SimpleNamespace(image_size=8))
     frame = SimpleNamespace(pts_present=torch.tensor([present]), pts_gt=gt[None])
@@ -358,7 +418,7 @@ def test_iou_head_learns_every_candidate():
 def test_first_prompt_stays_in_the_modalities_of_its_category():
     from types import SimpleNamespace
 
-    from sam4d_lite.model import FrameInput
+    from sam4d_lite.modeling.frame import FrameInput
 
     pts = torch.randn(50, 3).numpy()
     cf = SimpleNamespace(img_present=torch.tensor([True]), pts_present=torch.tensor([True]),
@@ -372,32 +432,6 @@ def test_first_prompt_stays_in_the_modalities_of_its_category():
         for i in range(40):
             seen |= set(T.first_prompt(cf, 0, np.random.default_rng(i), sim, ("img", "pts"), 8, cat).by_modality)
         assert seen == allowed, cat
-
-
-def test_both_masks_gives_the_other_modalitys_true_mask_empty_where_absent():
-    from types import SimpleNamespace
-
-    from sam4d_lite.model import FrameInput
-
-    pts = torch.randn(50, 3).numpy()
-    cf = SimpleNamespace(img_present=torch.tensor([True, True]), pts_present=torch.tensor([True, False]),
-                         img_gt=torch.zeros(2, 8, 8, dtype=torch.bool), pts_gt=torch.zeros(2, 50, dtype=torch.bool),
-                         input=FrameInput(0, np.eye(4), pts))
-    cf.img_gt[:, 2:5, 2:5] = True
-    cf.pts_gt[0, :10] = True
-    cf.pts_gt[1, 20:23] = True  # 3 points: under the visibility threshold, so absent (pts_present False)
-    masks_only = (1.0, 0.0, 0.0)
-    for o, want_pts in ((0, cf.pts_gt[0].float()), (1, torch.zeros(50))):
-        pr = T.first_prompt(cf, o, np.random.default_rng(0), T.SimConfig(first_prompt_probs=masks_only, both_masks=1.0),
-                            ("img", "pts"), 8, "img")
-        assert torch.equal(pr.by_modality["img"].mask, cf.img_gt[o].float())
-        assert torch.equal(pr.by_modality["pts"].mask, want_pts), o
-    for i in range(10):  # at 0, the default (the paper's), a mask prompt stays in one modality
-        pr = T.first_prompt(cf, 0, np.random.default_rng(i), T.SimConfig(first_prompt_probs=masks_only),
-                            ("img", "pts"), 8, "both")
-        assert len(pr.by_modality) == 1
-    with pytest.raises(ValueError, match=r"TrainConfig.sim.both_masks \(--both-masks\)"):
-        T.TrainConfig(sim=T.SimConfig(both_masks=2.0))
 
 
 def test_recomputed_encoders_give_the_same_loss_and_gradients(seq_dir):
@@ -443,16 +477,14 @@ def test_frozen_encoders_get_no_gradient_and_leave_the_others_unchanged(seq_dir)
 
 
 def test_a_stage_with_frozen_encoders_keeps_their_weights(seq_dir, tmp_path):
-    """train --freeze-encoders from an --init checkpoint: the encoders end as they began (AdamW's
-    weight decay included), the rest of the model trains."""
+    """The tiny recipe with --set stage2.freeze_encoders=true: stage 2's encoders end as stage 1
+    left them (AdamW's weight decay included), the rest of the model trains."""
     from sam4d_lite.checkpoint import load_checkpoint
 
-    common = ["--tiny", "--image-size", "64", "--data", str(seq_dir), "--no-rerun", "--steps", "2",
-              "--clip-len", "2", "--max-objects", "2", "--min-pixels", "4", "--min-points", "2"]
-    T.main(["--out", str(tmp_path / "s1"), *common])
-    T.main(["--out", str(tmp_path / "s2"), "--init", str(tmp_path / "s1" / "last.pt"), "--freeze-encoders", *common])
-    a, b = load_checkpoint(tmp_path / "s1" / "last.pt"), load_checkpoint(tmp_path / "s2" / "last.pt")
-    assert b["train_config"]["freeze_encoders"] is True
+    T.main(["--recipe", "tiny", "--out", str(tmp_path / "r"), "--data", str(seq_dir), "--no-rerun",
+            "--set", "stage2.freeze_encoders=true"])
+    a, b = (load_checkpoint(tmp_path / "r" / s / "last.pt") for s in ("stage1", "stage2"))
+    assert b["train_config"]["freeze_encoders"] is True and a["train_config"]["freeze_encoders"] is False
     moved = {k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
     assert moved and not any(k.startswith(("image_encoder.", "lidar_encoder.")) for k in moved), sorted(moved)[:5]
 
@@ -500,109 +532,6 @@ def test_a_clip_decoded_on_a_share_of_its_points_trains(seq_dir):
                if n.startswith("mask_decoder.upscale.pts"))
 
 
-def _record_burn_in(model, monkeypatch):
-    """Wraps the model's tracking calls and the loss: what each frame did, in order."""
-    calls = {"track": [], "carry": [], "memory": [], "loss": 0}
-    track, carry, memory, loss = model.track_step, model.carry_prompts, model.encode_memory, T.step_loss
-    model.track_step = lambda feats, *a, **k: calls["track"].append((feats.frame_idx, torch.is_grad_enabled())) \
-        or track(feats, *a, **k)
-    model.carry_prompts = lambda prev, m, s, feats, **k: calls["carry"].append((prev.frame_idx, feats.frame_idx)) \
-        or carry(prev, m, s, feats, **k)
-    model.encode_memory = lambda feats, *a, **k: calls["memory"].append(feats.frame_idx) or memory(feats, *a, **k)
-
-    def counted(*a, **k):
-        calls["loss"] += 1
-        return loss(*a, **k)
-
-    monkeypatch.setattr(T, "step_loss", counted)
-    return calls
-
-
-def test_burn_in_frames_track_without_gradient_or_loss(seq_dir, monkeypatch):
-    """Frames 1..k are tracked (carried, remembered) with autograd off and no loss; the supervised
-    frames after them get their carry from the last of them."""
-    torch.manual_seed(0)
-    model = SAM4DLite(T.tiny_config(image_size=64))
-    clip = ClipDataset([seq_dir], clip_len=5, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
-    f = [cf.input.frame_idx for cf in clip.frames]
-    calls = _record_burn_in(model, monkeypatch)
-    sim = T.SimConfig(second_prompt_prob=0.0, correct_prob=0.0)
-    loss, logs = T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights(), burn_in=2)
-    assert calls["track"] == [(f[0], True), (f[1], False), (f[2], False), (f[3], True), (f[4], True)]
-    assert calls["carry"] == list(zip(f[:-1], f[1:])), "every tracked frame is carried from the one before"
-    assert calls["memory"] == f[:4] and calls["loss"] == 3
-    loss.backward()
-    assert torch.isfinite(loss) and np.isfinite(logs["depth"])
-    calls = _record_burn_in(model, monkeypatch)
-    T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
-    assert calls["track"] == [(i, True) for i in f] and calls["loss"] == 5, "without it every frame is supervised"
-    with pytest.raises(ValueError, match="burn_in"):
-        T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights(), burn_in=4)
-
-
-def test_carry_unwarped_leaves_the_carried_image_masks_where_they_were(seq_dir, monkeypatch):
-    """SimConfig.carry_unwarped 1: each tracked frame's image carry is the previous frame's mask
-    probabilities in place (no flow is computed); 0: the flow moves them."""
-    from sam4d_lite import mask_carry
-
-    torch.manual_seed(0)
-    model = SAM4DLite(T.tiny_config(image_size=64))
-    clip = ClipDataset([seq_dir], clip_len=3, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
-    flows, carries = [], []
-    real_flow, real_carry = mask_carry.image_flow, model.carry_prompts
-    monkeypatch.setattr(mask_carry, "image_flow", lambda a, b: flows.append(1) or real_flow(a, b))
-
-    def spy(prev, masks, scores, frame, use_flow=True):
-        out = real_carry(prev, masks, scores, frame, use_flow=use_flow)
-        carries.append((masks["img"].detach(), scores["img"].detach(), out))
-        return out
-
-    monkeypatch.setattr(model, "carry_prompts", spy)
-    for p in (1.0, 0.0):
-        flows.clear(), carries.clear()
-        sim = T.SimConfig(second_prompt_prob=0.0, correct_prob=0.0, carry_drop=0.0, carry_unwarped=p)
-        T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
-        assert len(carries) == 2
-        moved = False
-        for logits, scores, out in carries:
-            held = torch.sigmoid(logits) * (scores > 0).float()[:, None, None]
-            for o, pr in enumerate(out):
-                same = torch.allclose(pr.by_modality["img"].mask, held[o])
-                assert same or p == 0.0, "unwarped, the image carry is the previous mask in place"
-                moved |= not same
-        assert (len(flows) == 0) == (p == 1.0) and moved == (p == 0.0), (p, len(flows), moved)
-
-
-def test_the_second_prompt_falls_after_the_burn_in(seq_dir, monkeypatch):
-    torch.manual_seed(0)
-    model = SAM4DLite(T.tiny_config(image_size=64))
-    clip = ClipDataset([seq_dir], clip_len=5, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
-    f = [cf.input.frame_idx for cf in clip.frames]
-    sim = T.SimConfig(first_prompt_probs=(1.0, 0.0, 0.0), second_prompt_prob=1.0, correct_prob=0.0)
-    seen = set()
-    with torch.no_grad():
-        for seed in range(6):
-            calls = _record_burn_in(model, monkeypatch)
-            T.run_clip(model, clip, np.random.default_rng(seed), sim, T.LossWeights(), burn_in=2)
-            frames = [i for i, _ in calls["track"]]
-            twice = [i for i in set(frames) if frames.count(i) == 2]
-            assert len(twice) == 1 and twice[0] in f[3:], calls["track"]
-            seen.add(twice[0])
-    assert seen == set(f[3:]), "either supervised tracked frame can take it"
-
-
-def test_train_with_burn_in_reads_the_extra_frames(seq_dir, tmp_path):
-    from sam4d_lite.checkpoint import load_checkpoint
-
-    # clip_len 3 + burn_in 2 is the sequence's 5 frames; --correct-clicks rides along to the config
-    T.main(["--out", str(tmp_path / "b"), "--tiny", "--image-size", "64", "--data", str(seq_dir), "--no-rerun",
-            "--steps", "3", "--clip-len", "3", "--burn-in", "2", "--max-objects", "2", "--min-pixels", "4",
-            "--min-points", "2", "--correct-clicks", "2"])
-    ck = load_checkpoint(tmp_path / "b" / "last.pt")
-    assert ck["step"] == 3 and ck["train_config"]["sim"]["burn_in"] == 2
-    assert ck["train_config"]["sim"]["correct_clicks"] == 2
-
-
 _HEAP_PROBE = """
 import ctypes, sys
 from sam4d_lite.train import cap_heap_growth
@@ -633,20 +562,14 @@ def test_capped_heap_gives_freed_large_blocks_back():
 
 @pytest.mark.parametrize("field,value", [("steps", 0), ("lr", 0.0), ("pct_start", 1.0), ("clip_len", 0),
                                          ("curriculum", 1.5), ("max_objects", 0), ("grad_clip", -1.0),
-                                         ("decode_points", 0.0), ("decode_points", 1.5), ("ema", 1.0), ("ema", -0.1)])
+                                         ("decode_points", 0.0), ("decode_points", 1.5), ("ema", 1.0), ("ema", -0.1),
+                                         ("model", "huge"), ("variant", "radar-only"), ("split", "nowhere"),
+                                         ("image_size", 100)])
 def test_train_config_names_a_bad_value(field, value):
-    with pytest.raises(ValueError, match=f"TrainConfig.{field} "):
+    with pytest.raises(ValueError, match=f"TrainConfig.{field} must be"):
         T.TrainConfig(**{field: value})
-    with pytest.raises(ValueError, match=r"TrainConfig.sim.carry_none \(--carry-none\)"):
-        T.TrainConfig(sim=T.SimConfig(carry_none=1.5))
-    with pytest.raises(ValueError, match=r"TrainConfig.sim.jitter_scale \(--jitter-scale\)"):
-        T.TrainConfig(sim=T.SimConfig(jitter_scale=1.0))
-    with pytest.raises(ValueError, match=r"TrainConfig.sim.burn_in \(--burn-in\)"):
-        T.TrainConfig(clip_len=1, sim=T.SimConfig(burn_in=2))
-    with pytest.raises(ValueError, match=r"TrainConfig.sim.burn_in \(--burn-in\)"):
-        T.TrainConfig(sim=T.SimConfig(burn_in=-1))
-    with pytest.raises(ValueError, match=r"TrainConfig.sim.carry_unwarped \(--carry-unwarped\)"):
-        T.TrainConfig(sim=T.SimConfig(carry_unwarped=1.5))
+    with pytest.raises(ValueError, match=r"TrainConfig.sim.teacher_forcing must be in \[0, 1\]"):
+        T.TrainConfig(sim=T.SimConfig(teacher_forcing=1.5))
 
 
 def _lrs(tc):
@@ -677,65 +600,6 @@ def test_one_cycle_is_table_a1s_schedule_and_survives_a_few_steps():
     lrs = _lrs(T.TrainConfig(steps=10, pct_start=0.1, lr=1e-3))
     assert lrs[0] == pytest.approx(1e-4) and max(lrs) > 0.8e-3 and all(np.isfinite(lrs))
     assert lrs[1:] == sorted(lrs[1:], reverse=True)
-
-
-@pytest.mark.parametrize("flag, key, weights", [("--score-evidence", "score_evidence", "mask_decoder.evidence_proj."),
-                                                ("--score-from-mask", "score_from_mask", "mask_decoder.mask_evidence_proj.")])
-def test_a_score_flag_builds_a_new_model_with_it_and_a_second_stage_keeps_it(seq_dir, tmp_path, flag, key, weights):
-    """train --score-evidence / --score-from-mask: the run's model (and its checkpoint's config)
-    has it; an --init stage from that checkpoint keeps it without the flag, as it keeps the rest of
-    the config."""
-    from sam4d_lite.checkpoint import load_checkpoint
-
-    common = ["--tiny", "--image-size", "64", "--data", str(seq_dir), "--no-rerun", "--steps", "1",
-              "--clip-len", "1", "--max-objects", "2", "--min-pixels", "4", "--min-points", "2"]
-    T.main(["--out", str(tmp_path / "s1"), flag, *common])
-    s1 = load_checkpoint(tmp_path / "s1" / "last.pt")
-    assert s1["config"][key] is True
-    assert any(k.startswith(weights) for k in s1["model"])
-    T.main(["--out", str(tmp_path / "s2"), "--init", str(tmp_path / "s1" / "last.pt"), *common])
-    assert load_checkpoint(tmp_path / "s2" / "last.pt")["config"][key] is True
-    T.main(["--out", str(tmp_path / "plain"), *common])
-    plain = load_checkpoint(tmp_path / "plain" / "last.pt")
-    assert plain["config"][key] is False
-    assert not any(k.startswith(weights) for k in plain["model"])
-
-
-def test_score_reading_tells_a_score_that_reads_the_mask_from_one_that_only_sees_it_given(seq_dir, tmp_path):
-    model = SAM4DLite(T.tiny_config(image_size=64)).eval()
-    ds = ClipDataset([seq_dir], clip_len=1, max_objects=4, image_size=64, augment=False, min_pixels=10, min_points=5)
-    plain = model.decode
-    seen = []
-
-    def scripted(reads):  # the object score of a scripted decoder: 3 where the modality's mask holds something
-        def decode(feats, prompts, cond, multimask=False):
-            out = plain(feats, prompts, cond, multimask)
-            seen.extend(prompts)
-            for m in model.modalities:
-                holds = torch.tensor([float(p.by_modality[m].mask.any()) for p in prompts])
-                out.object_score[m] = 3.0 * holds if reads[m] else torch.full_like(holds, 3.0)
-            return out
-        return decode
-
-    for reads in ({"img": True, "pts": True}, {"img": False, "pts": True}, {"img": True, "pts": False}):
-        model.decode = scripted(reads)
-        got = T.score_reading(model, ds, np.random.default_rng(0), clips=3)
-        assert set(got) == {"img", "pts"} and all(v["objects"] > 0 for v in got.values())
-        for m in model.modalities:
-            assert got[m]["reads"] == reads[m], (reads, got)
-            assert got[m]["true"] == 3.0 and got[m]["empty"] == (0.0 if reads[m] else 3.0)
-    # every prompt gives both modalities a mask; the emptied passes empty exactly one of them
-    kinds = {tuple(bool(p.by_modality[m].mask.any()) for m in ("img", "pts")) for p in seen}
-    assert kinds == {(True, True), (False, True), (True, False)}, kinds
-    model.decode = plain
-    assert model.training is False
-    # a finished run stores it in its checkpoint and says it; a cut one does not
-    kw = dict(data=str(seq_dir), model_config=T.tiny_config(image_size=64), rerun=False, progress=False)
-    T.train(tiny_train_config(), tmp_path / "cut", stop_after=2, **kw)
-    assert "score_reading" not in torch.load(tmp_path / "cut" / "last.pt", weights_only=False)
-    T.train(tiny_train_config(steps=2), tmp_path / "run", **kw)
-    ck = torch.load(tmp_path / "run" / "last.pt", weights_only=False)
-    assert set(ck["score_reading"]) == {"img", "pts"} and ck["step"] == 2
 
 
 def test_correct_clicks_accumulate_in_the_error_region_each_decode_supervised(seq_dir, monkeypatch):
@@ -804,7 +668,7 @@ def test_correct_clicks_accumulate_in_the_error_region_each_decode_supervised(se
     with torch.no_grad():
         T.run_clip(model, clip, np.random.default_rng(1), sim, T.LossWeights())
     assert losses == [f[0]] * 2 + f[1:] and len(calls) == O, "the default: one correction"
-    with pytest.raises(ValueError, match="--correct-clicks"):
+    with pytest.raises(ValueError, match="TrainConfig.sim.correct_clicks"):
         T.TrainConfig(sim=T.SimConfig(correct_clicks=0))
 
 

@@ -1,4 +1,4 @@
-"""Tests of sam4d_lite.umpe: sine encodings, the shared 3D MLP (Eq. 1-5), lifting and depth bins."""
+"""Tests of sam4d_lite.modeling.umpe: sine encodings, the shared 3D MLP (Eq. 1-5), lifting and depth bins."""
 
 import math
 
@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from sam4d_lite.geometry import project
-from sam4d_lite.umpe import UMPE, SinPE2D, SinPE3D, sine_encoding
+from sam4d_lite.modeling.geometry import project
+from sam4d_lite.modeling.umpe import UMPE, SinPE2D, SinPE3D, sine_encoding
 
 
 def front_camera() -> tuple[np.ndarray, np.ndarray]:

@@ -37,7 +37,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from scipy.sparse import csr_matrix
 
-from ..geometry import dbscan, project
+from ..modeling.geometry import dbscan, project
 
 __all__ = ["FusedMasklet", "FusionConfig", "FusionResult", "dbscan", "fuse_masklets", "project_masklets",
            "select_main_cluster", "vote_rate"]

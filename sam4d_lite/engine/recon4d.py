@@ -33,7 +33,7 @@ import cv2
 import numpy as np
 import torch
 
-from ..geometry import project, se3_inverse
+from ..modeling.geometry import project, se3_inverse
 
 __all__ = ["MappingTable", "Reconstruction4D", "box_to_lidar", "cast_rays", "lidar_pixel_correspondences",
            "pose_error", "reconstruct_4d", "solve_pnp"]

@@ -26,26 +26,13 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .mask_decoder import MLP
-from .prompt_encoder import ImageMaskDownsampler, LayerNorm2d, LidarMaskDownsampler
+from .common import MLP, LayerNorm2d
+from .frame import TokenGeometry
+from .prompt_encoder import ImageMaskDownsampler, LidarMaskDownsampler
 from .sparse import SparseConv3d
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .model import FrameFeatures
-
-
-@dataclass
-class TokenGeometry:
-    """Where a frame's stride-16 tokens are, in that frame's LiDAR coordinates.
-
-    ``xyz``: (S, 3) voxel centres (LiDAR) or (S, K, 3) token centres lifted at K depth bins
-    (image); ``uv_norm`` (S, 2) and ``weights`` (S, K) the image tokens' normalised pixel centres
-    and depth distribution (None for LiDAR).
-    """
-
-    xyz: torch.Tensor
-    uv_norm: torch.Tensor | None = None
-    weights: torch.Tensor | None = None
+    from .frame import FrameFeatures
 
 
 @dataclass

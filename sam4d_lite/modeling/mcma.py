@@ -45,7 +45,8 @@ from torch import Tensor, nn
 from .geometry import relative_pose, transform_points
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .memory import MemoryEntry, TokenGeometry
+    from .frame import TokenGeometry
+    from .memory import MemoryEntry
     from .umpe import UMPE
 
 __all__ = ["MCMA", "Attention", "MemoryTokens", "ModalityBlock", "align_memory", "encode_memory_positions"]
@@ -154,16 +155,19 @@ class Attention(nn.Module):
         k: Tensor,
         v: Tensor,
         *,
+        q_pos: Tensor | None = None,
         k_pos: Tensor | None = None,
         key_padding_mask: Tensor | None = None,
     ) -> Tensor:
         """``q`` (Bq, L, d_model), ``k``/``v`` (Bk, S, kv_dim) -> (max(Bq, Bk), L, d_model).
 
         Batch 1 broadcasts against B *after* the projections, so a shared input is projected
-        once. ``k_pos`` (., S, d_model) is added to the projected keys; ``key_padding_mask``
-        (B, S) is True where a key must be ignored.
+        once. ``q_pos`` (., L, d_model) and ``k_pos`` (., S, d_model) are added to the projected
+        queries and keys; ``key_padding_mask`` (B, S) is True where a key must be ignored.
         """
         q, k, v = self.q_proj(q), self.k_proj(k), self.v_proj(v)
+        if q_pos is not None:
+            q = q + q_pos
         if k_pos is not None:
             k = k + k_pos
         B = max(q.shape[0], k.shape[0], 1 if key_padding_mask is None else key_padding_mask.shape[0])
@@ -215,10 +219,12 @@ class ModalityBlock(nn.Module):
     def attend_memory(self, x: Tensor, pos: Tensor, memory: MemoryTokens | None) -> Tensor:
         """Eq. 9; objects without memory get ``no_mem_embed`` instead of an attention update.
 
-        The queries carry the current frame's UMPE ``pos`` as the keys carry the moved memory
-        positions Phi(T x): Eq. 8 aligns memory to the current frame so that a token can find
-        what was stored at its own place, which needs its place in the query (SAM2 rotates both
-        queries and keys with RoPE for the same reason)."""
+        Queries and keys carry their positions in one form, added after the projections: the
+        query is W_q x + P_t, the key W_k M + Phi(T x'). Eq. 8 moves memory into the current
+        frame so that a token finds what was stored at its own place; with both positions
+        outside the projections the term P_t . Phi(T x') matches places from the first step
+        instead of being learned through W_q (SAM2 rotates queries and keys alike with RoPE for
+        the same reason)."""
         if memory is None:
             return x + self.no_mem_embed
         has = memory.has_memory()
@@ -227,7 +233,7 @@ class ModalityBlock(nn.Module):
             # All-masked rows would give NaN; let them attend to anything and discard the result.
             mask = mask & has[:, None]
         upd = self.mem_attn(
-            self.norm_mem(x) + pos, memory.feats, memory.feats, k_pos=memory.pos, key_padding_mask=mask
+            self.norm_mem(x), memory.feats, memory.feats, q_pos=pos, k_pos=memory.pos, key_padding_mask=mask
         )
         return x + torch.where(has[:, None, None], upd, self.no_mem_embed)
 

@@ -16,8 +16,8 @@ geometry in the shared 3D space that UMPE is about:
 - a box (image corners, or LiDAR BEV corners): 1 inside and 0 outside, carried across the same way
   (a BEV box's points, projected, span the image rectangle).
 
-- a mask (a user's mask prompt, the previous logits of a correction, or the carried mask of a
-  tracked frame, ``mask_carry.py``): its probabilities on its own modality at full resolution
+- a mask (a user's mask prompt, or the previous logits of a correction): its probabilities
+  on its own modality at full resolution
   (the stride-16 dense prompt embedding alone cannot hold an object smaller than a token, which
   most of a street's objects are at 256x256); an image mask reaches the LiDAR points through
   their projection, a LiDAR mask the image cells its points project into.
@@ -38,7 +38,7 @@ from .prompts import LABEL_NEG, LABEL_POS, MODALITIES, ObjectPrompt
 from .sparse import pool_to_voxels
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .model import FrameFeatures
+    from .frame import FrameFeatures
 
 NUM_FIELDS = 4  # positive clicks, negative clicks, boxes, masks
 MASK = 3

@@ -17,9 +17,7 @@ segment; 256 keeps the generator's camera resolution.
 
 from __future__ import annotations
 
-import math
-from dataclasses import asdict, dataclass, field, replace
-from typing import Callable
+from dataclasses import asdict, dataclass, replace
 
 import numpy as np
 import torch
@@ -27,33 +25,18 @@ import torch.nn.functional as F
 import torch.utils.checkpoint
 from torch import nn
 
-from . import geometry, mask_carry
-from .guided_upsampling import GuidedFilter
-from .image_encoder import ImageEncoder, ImageFeatures, normalize_image
-from .lidar_encoder import LidarEncoder, LidarFeatures
+from . import geometry
+from .frame import (CameraGeometry, FrameFeatures, FrameInput, TokenGeometry, TrackOutput,
+                    scale_intrinsics)
+from .image_encoder import ImageEncoder, normalize_image
+from .lidar_encoder import LidarEncoder
 from .mask_decoder import MaskDecoder
 from .mcma import MCMA, MemoryTokens
-from .memory import MemoryEncoder, MemoryEntry, ObjectPointer, TokenGeometry
+from .memory import MemoryEncoder, MemoryEntry, ObjectPointer
 from .prompt_encoder import PromptEncoder
 from .prompts import MODALITIES, ObjectPrompt
 from .umpe import UMPE
 
-# SAM2's logit for "no object here": low enough that sigmoid is 0, finite so arithmetic stays sane.
-NO_OBJ_LOGIT = -1024.0
-# The guided filter's output is a fit, not a probability: clamped to [floor, 1 - floor] before the logit.
-GUIDED_PROB_FLOOR = 1e-4
-# Filtered only around each mask's probabilities above this (GuidedFilter's crop; below it stays bilinear).
-GUIDED_SUPPORT = 1e-3
-# A pixel is in the guided mask from this filtered value on (the returned logits are 0 there). Below
-# 0.5 for the reason of MASK_CELL_COVER: upsampling a coarse mask thins small shapes. On val (semi,
-# 6 sequences) 0.4 against 0.5: first-frame mask 57.6 -> 59.0, box 53.5 -> 55.3, 1 click 48.8 -> 49.0.
-GUIDED_THRESHOLD = 0.4
-# The lite config's test side over its trained side (SAM4DConfig.test_image_size). On val,
-# semi-supervised image / LiDAR mIoU, first-frame mask, box and 1 click summed over both modalities:
-# the shipped model (trained at 256) at 256 px 338.8, 288 px 342.2, 320 px 362.3, 352 px 363.8, 384 px
-# 362.8 (320 costs 1.56x the pixels of 256 where 352 costs 1.89x). 100 more steps at 320 from it
-# (not shipped, see README) at 320 px 351.2, 400 px 374.9, 448 px 369.6: the same ratio was best.
-TEST_SCALE = 1.25
 
 
 @dataclass
@@ -77,26 +60,11 @@ class SAM4DConfig:
     max_unprompted: int = 4
     max_prompted: int = 2
     use_ego_motion: bool = True
-    prompt_fields: bool = True  # our addition for from-scratch CPU training, see prompt_fields.py
-    carry_masks: bool = True  # our addition: previous masks as the dense prompt when tracking, see mask_carry.py
-    # Our addition, off in the shipped model and the recipe: the prompt fields' token-level sums enter the object
-    # score (MaskDecoder.score_evidence; train --score-evidence).
-    score_evidence: bool = False
-    # Our addition, on in the shipped model (session 24) and the recipe's stage 1: the decoded mask's
-    # peak logit and soft area enter the object score (MaskDecoder.mask_evidence; train --score-from-mask).
-    score_from_mask: bool = False
-    # How the image carry moves: "flow", or "still" (the ego-motion for an object whose LiDAR points
-    # stand still, the flow for the others; mask_carry.warp_still, which says why "flow" stays).
-    carry_warp: str = "flow"
-    # Our addition: output image masks upsampled to the camera along its edges (guided_upsampling.py);
-    # radius 0 is bilinear, as SAM2. Radius and ridge chosen on the val split.
-    guided_radius: int = 3
-    guided_eps: float = 1e-4
-    # Our addition: the side the predictor runs the model at (0: ``image_size``, the trained one). The
-    # encoders are convolutions and the position embedding is resized (bicubic), so a model trained
-    # at 256 runs at 320 on the camera's 256 px image upsampled: every object covers more stride-16
-    # tokens and stride-4 mask cells. See SAM4DPredictor for what it measured.
-    test_image_size: int = 0
+    # Our addition, not the paper's: clicks, boxes and masks also rasterised into both modalities
+    # as per-pixel / per-point fields (prompt_fields.py). Trained from scratch on a CPU, the decoder
+    # does not learn to find a prompt's object from SAM's sparse tokens and stride-16 dense
+    # embedding alone within the budget (docs/OPTIONS.md); tracked frames have no prompt and use none.
+    prompt_fields: bool = True
 
     def __post_init__(self):
         self.modalities = tuple(self.modalities)
@@ -105,17 +73,11 @@ class SAM4DConfig:
             raise ValueError(f"modalities must be a non-empty subset of {MODALITIES}, got {self.modalities}")
         if self.image_size % 16:
             raise ValueError(f"image_size must be a multiple of 16, got {self.image_size}")
-        if self.test_image_size < 0 or self.test_image_size % 16:
-            raise ValueError(f"test_image_size must be 0 or a multiple of 16, got {self.test_image_size}")
-        if self.carry_warp not in mask_carry.WARPS:
-            raise ValueError(f"carry_warp must be one of {mask_carry.WARPS}, got {self.carry_warp!r}")
         self.point_range = tuple(tuple(float(v) for v in r) for r in self.point_range)
 
     @classmethod
     def lite(cls, **overrides) -> "SAM4DConfig":
-        """The shipped size; the predictor runs it at 1.25x the trained side (``test_image_size``)."""
-        side = overrides.get("image_size", cls.image_size)
-        overrides.setdefault("test_image_size", 16 * round(side * TEST_SCALE / 16))
+        """The shipped size."""
         return cls(**overrides)
 
     @classmethod
@@ -128,111 +90,6 @@ class SAM4DConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
-
-
-def scale_intrinsics(K: torch.Tensor, sx: float, sy: float) -> torch.Tensor:
-    """K of an image resized by (sx, sy). Pixel centres are at integer coordinates (OpenCV, and
-    the generator's rays), so a pixel u maps to (u + 0.5) * s - 0.5, and so does the principal point."""
-    K = K.clone()
-    K[0, 0], K[1, 1] = K[0, 0] * sx, K[1, 1] * sy
-    K[0, 1] = K[0, 1] * sx
-    K[0, 2] = (K[0, 2] + 0.5) * sx - 0.5
-    K[1, 2] = (K[1, 2] + 0.5) * sy - 0.5
-    return K
-
-
-def camera_to_model_pixels(uv, sx: float, sy: float):
-    """Camera pixels (..., 2) -> model-image pixels, with integer pixel centres (see ``scale_intrinsics``)."""
-    return (uv + 0.5) * uv.new_tensor([sx, sy]) - 0.5
-
-
-@dataclass
-class CameraGeometry:
-    """The camera as the model sees it: intrinsics scaled to the square model image."""
-
-    name: str
-    K: torch.Tensor  # (3,3) in model-image pixels
-    camera_to_lidar: torch.Tensor  # (4,4)
-    image_size: int  # S, model image is S x S
-    orig_hw: tuple[int, int]  # (H, W) of the camera image
-
-
-
-@dataclass
-class FrameInput:
-    """What one frame gives the model: a camera image with its calibration, and a LiDAR scan."""
-
-    frame_idx: int
-    lidar_to_world: np.ndarray  # (4,4) float64 ego pose
-    points: np.ndarray  # (N,3) LiDAR frame
-    image: np.ndarray | None = None  # (H,W,3) uint8
-    camera_name: str = "FRONT"
-    K: np.ndarray | None = None  # (3,3) camera pixels
-    camera_to_lidar: np.ndarray | None = None  # (4,4)
-
-    @classmethod
-    def from_sequence(cls, seq, frame_idx: int, camera: str = "FRONT") -> "FrameInput":
-        fr = seq.frames[frame_idx]
-        cam = seq.cameras[camera]
-        return cls(frame_idx=frame_idx, lidar_to_world=fr.lidar_to_world, points=fr.points,
-                   image=fr.images[camera], camera_name=camera, K=cam.K, camera_to_lidar=cam.camera_to_lidar)
-
-
-@dataclass
-class FrameFeatures:
-    """A frame after the encoders (computed once, reused by every prompt and object).
-
-    ``tokens[m]`` (1, T_m, D) encoder tokens at stride 16; ``pos[m]`` (1, T_m, D) their UMPE;
-    ``geometry[m]`` what the memory stores to re-encode the positions at a later frame.
-    """
-
-    frame_idx: int
-    lidar_to_world: torch.Tensor  # (4,4) float64
-    points: torch.Tensor  # (N,3)
-    camera: CameraGeometry | None
-    image: ImageFeatures | None
-    lidar: LidarFeatures | None
-    depth_prob: torch.Tensor | None  # (1, K, h, w) depth-bin distribution of the image tokens
-    tokens: dict[str, torch.Tensor]
-    pos: dict[str, torch.Tensor]
-    geometry: dict[str, TokenGeometry]
-    gray: np.ndarray | None = None  # (S, S) uint8 model image in grey levels, for the mask carry's flow
-    guide: np.ndarray | None = None  # (H, W, 3) camera image, for the guided upsampling of output masks
-    _cache: dict = field(default_factory=dict, repr=False)
-
-    @property
-    def num_points(self) -> int:
-        return int(self.points.shape[0])
-
-    def cache(self, key: str, make: Callable):
-        if key not in self._cache:
-            self._cache[key] = make()
-        return self._cache[key]
-
-    def depth_weights_at(self, uv: torch.Tensor) -> torch.Tensor:
-        """Depth-bin weights (P, K) at model pixels uv (P, 2), bilinearly sampled."""
-        from .umpe import UMPE
-
-        h, w = self.depth_prob.shape[-2:]
-        weights = self.depth_prob.flatten(2).transpose(1, 2)  # (1, h*w, K)
-        return UMPE.sample_depth_weights(weights, (h, w), (uv + 0.5) / self.camera.image_size)[0]
-
-
-@dataclass
-class TrackOutput:
-    """One tracking step's result for B objects.
-
-    ``masks[m]``: best-candidate logits, (B, 4h, 4w) for img (stride 4 of the model image) or
-    (B, N) for pts; ``all_masks[m]`` every candidate (B, K, ...); ``iou[m]`` (B, K) predicted IoU;
-    ``best[m]`` (B,) chosen candidate; ``object_score[m]`` (B,) logit; ``obj_ptr[m]`` (B, D).
-    """
-
-    masks: dict[str, torch.Tensor]
-    all_masks: dict[str, torch.Tensor]
-    iou: dict[str, torch.Tensor]
-    best: dict[str, torch.Tensor]
-    object_score: dict[str, torch.Tensor]
-    obj_ptr: dict[str, torch.Tensor]
 
 
 class SAM4DLite(nn.Module):
@@ -259,9 +116,7 @@ class SAM4DLite(nn.Module):
                          use_ego_motion=cfg.use_ego_motion)
         self.prompt_encoder = PromptEncoder(d_model=D, umpe=self.umpe, modalities=mods, use_fields=cfg.prompt_fields)
         self.mask_decoder = MaskDecoder(d_model=D, modalities=mods, num_multimask=cfg.num_multimask,
-                                        depth=cfg.decoder_depth, num_heads=cfg.num_heads, mlp_dim=4 * D,
-                                        score_evidence=cfg.score_evidence and cfg.prompt_fields,
-                                        score_from_mask=cfg.score_from_mask)
+                                        depth=cfg.decoder_depth, num_heads=cfg.num_heads, mlp_dim=4 * D)
         self.memory_encoder = MemoryEncoder(d_model=D, mem_dim=cfg.mem_dim, modalities=mods)
         self.object_pointer = ObjectPointer(d_model=D, modalities=mods)
         # Added to the memory of an object judged absent in a modality (SAM2's no_obj_embed_spatial).
@@ -296,7 +151,7 @@ class SAM4DLite(nn.Module):
         if not torch.isfinite(points).all():
             raise ValueError("points contain NaN or infinite coordinates")
         tokens, pos, geo = {}, {}, {}
-        camera = image_feats = lidar_feats = depth_prob = gray = guide = None
+        camera = image_feats = lidar_feats = depth_prob = guide = None
         if "img" in self.modalities:
             if frame.image is None or frame.K is None or frame.camera_to_lidar is None:
                 raise ValueError("this model needs a camera: FrameInput.image, .K and .camera_to_lidar must be set")
@@ -308,8 +163,7 @@ class SAM4DLite(nn.Module):
             K = scale_intrinsics(torch.as_tensor(np.asarray(frame.K), dtype=torch.float32), S / W, S / H)
             camera = CameraGeometry(frame.camera_name, K.to(dev), c2l.to(dev), S, (H, W))
             image_feats = run(self.image_encoder, normalize_image(frame.image, S).to(dev))
-            gray = mask_carry.model_gray(frame.image, S) if cfg.carry_masks else None
-            guide = np.asarray(frame.image) if cfg.guided_radius > 0 else None
+            guide = np.asarray(frame.image)
             h, w = image_feats.s16.shape[-2:]
             pos["img"], uv_norm, xyz_bins, weights = self.umpe.encode_image_tokens(
                 image_feats.s16, camera.K, camera.camera_to_lidar, (S, S))
@@ -325,7 +179,7 @@ class SAM4DLite(nn.Module):
             geo["pts"] = TokenGeometry(xyz=xyz)
         return FrameFeatures(frame_idx=frame.frame_idx, lidar_to_world=L.to(dev), points=points, camera=camera,
                              image=image_feats, lidar=lidar_feats, depth_prob=depth_prob, tokens=tokens,
-                             pos=pos, geometry=geo, gray=gray, guide=guide)
+                             pos=pos, geometry=geo, guide=guide)
 
     # ------------------------------------------------------------------------------ memory
     def memory_tokens(self, frame: FrameFeatures, memories: list[list[MemoryEntry]]) -> dict[str, MemoryTokens]:
@@ -396,40 +250,6 @@ class SAM4DLite(nn.Module):
             for b in range(B)
         ]
 
-    def carry_prompts(self, prev: FrameFeatures, prev_masks: dict[str, torch.Tensor],
-                      prev_scores: dict[str, torch.Tensor], frame: FrameFeatures,
-                      use_flow: bool = True) -> list[ObjectPrompt | None]:
-        """Prompts of B tracked objects on ``frame`` from their masks on the previous tracked frame
-        (``mask_carry.py``); a list of None when the config has ``carry_masks`` off. ``use_flow=False``
-        leaves the image masks where they were (training's ``SimConfig.carry_unwarped``)."""
-        B = next(iter(prev_masks.values())).shape[0]
-        if not self.config.carry_masks:
-            return [None] * B
-        flow = None
-        if use_flow and prev.gray is not None and frame.gray is not None:  # one flow per pair of frames, for every object
-            flow = frame.cache(("flow", prev.frame_idx), lambda: mask_carry.image_flow(prev.gray, frame.gray))
-        return mask_carry.carry_prompts({m: prev_masks[m] for m in self.modalities}, prev_scores, prev.points,
-                                        prev.lidar_to_world, frame.points, frame.lidar_to_world,
-                                        use_ego_motion=self.config.use_ego_motion, flow=flow,
-                                        image_size=frame.camera.image_size if frame.camera else None,
-                                        warp=self.config.carry_warp,
-                                        camera=(frame.camera.K, frame.camera.camera_to_lidar) if frame.camera else None)
-
-    # ------------------------------------------------------------------------------ helpers
-    def upsample_image_logits(self, logits: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:
-        """(B, 4h, 4w) stride-4 logits -> (B, H, W) at the camera's resolution: bilinear, then (with
-        ``guided_radius`` > 0 and the frame's camera image) the probabilities guided-filtered along
-        the image's edges (``guided_upsampling.py``) and returned as logits again, shifted so that 0
-        is ``GUIDED_THRESHOLD``."""
-        H, W = frame.camera.orig_hw
-        up = F.interpolate(logits[:, None], size=(H, W), mode="bilinear", align_corners=False)[:, 0]
-        cfg = self.config
-        if cfg.guided_radius <= 0 or frame.guide is None or len(up) == 0:
-            return up
-        filt = frame.cache("guided_filter", lambda: GuidedFilter(frame.guide, cfg.guided_radius, cfg.guided_eps))
-        q = filt(torch.sigmoid(up).cpu(), support=GUIDED_SUPPORT).to(up.device)
-        return torch.logit(q.clamp(GUIDED_PROB_FLOOR, 1 - GUIDED_PROB_FLOOR)) - math.log(GUIDED_THRESHOLD / (1 - GUIDED_THRESHOLD))
-
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per component, as supp. A lists them (a shared module, the UMPE inside the
         prompt encoder, is counted once, under its first owner)."""
@@ -443,11 +263,8 @@ class SAM4DLite(nn.Module):
         return counts
 
 
-# A stride-4 cell is inside a given image mask from this covered fraction on. Below 0.5 on purpose:
-# the logits are upsampled bilinearly and thresholded at 0, which thins a shape; measured on the test
-# split's objects, the upsampled mask's mean IoU with the original is 0.78 at 0.5 and 0.82 at 0.4, and
-# thin objects (poles, far pedestrians) lost entirely go from 6% to 1%.
-MASK_CELL_COVER = 0.4
+# A stride-4 cell is inside a given image mask from half covered on (area average, then 0.5).
+MASK_CELL_COVER = 0.5
 
 
 def mask_to_logits(modality: str, mask: torch.Tensor, frame: FrameFeatures) -> torch.Tensor:

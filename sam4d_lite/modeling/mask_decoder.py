@@ -25,26 +25,12 @@ import torch.nn.functional as F
 import torch.utils.checkpoint
 from torch import nn
 
-from .prompt_encoder import LayerNorm2d
-from .prompt_fields import NUM_FIELDS, pool_fields_to_tokens
+from .common import MLP, LayerNorm2d
+from .prompt_fields import NUM_FIELDS
 from .sparse import sparse_gather_parent
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .model import FrameFeatures
-
-
-class MLP(nn.Module):
-    """A small ReLU MLP (SAM's hypernetworks and heads)."""
-
-    def __init__(self, in_dim: int, hidden: int, out_dim: int, num_layers: int = 3):
-        super().__init__()
-        dims = [in_dim] + [hidden] * (num_layers - 1) + [out_dim]
-        self.layers = nn.ModuleList(nn.Linear(a, b) for a, b in zip(dims[:-1], dims[1:]))
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        for i, layer in enumerate(self.layers):
-            x = layer(x) if i == len(self.layers) - 1 else F.relu(layer(x))
-        return x
+    from .frame import FrameFeatures
 
 
 class Attention(nn.Module):
@@ -188,14 +174,10 @@ class MaskDecoder(nn.Module):
       modalities: e.g. ("img", "pts"); each gets an upscaler, hypernetworks and heads.
       num_multimask: candidates returned with ``multimask=True`` (3, as SAM).
       depth, num_heads, mlp_dim: the two-way transformer's size.
-      score_evidence: the prompt fields' sums enter the object score (``score_evidence``).
-      score_from_mask: the decoded mask's peak logit and soft area enter the object score
-        (``mask_evidence``).
     """
 
     def __init__(self, *, d_model: int, modalities: tuple[str, ...], num_multimask: int = 3,
-                 depth: int = 2, num_heads: int = 4, mlp_dim: int = 256, score_evidence: bool = False,
-                 score_from_mask: bool = False):
+                 depth: int = 2, num_heads: int = 4, mlp_dim: int = 256):
         super().__init__()
         self.modalities = tuple(modalities)
         self.num_mask_tokens = num_multimask + 1
@@ -220,21 +202,6 @@ class MaskDecoder(nn.Module):
         self.field_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor([3.0, -3.0, 1.0, 6.0])) for m in self.modalities})
         self.proto_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor(4.0)) for m in self.modalities})
         self.score_head = nn.ModuleDict({m: MLP(d_model, d_model, 1) for m in self.modalities})
-        # Field evidence for the object score (``score_evidence``): zero at init, so that a model
-        # started from a checkpoint without it (train --init) begins as that checkpoint.
-        self.evidence_proj = None
-        if score_evidence:
-            self.evidence_proj = nn.ModuleDict({m: nn.Linear(NUM_FIELDS, d_model) for m in self.modalities})
-            for lin in self.evidence_proj.values():
-                nn.init.zeros_(lin.weight)
-                nn.init.zeros_(lin.bias)
-        # Mask evidence for the object score (``mask_evidence``), zero at init for the same reason.
-        self.mask_evidence_proj = None
-        if score_from_mask:
-            self.mask_evidence_proj = nn.ModuleDict({m: nn.Linear(2, d_model) for m in self.modalities})
-            for lin in self.mask_evidence_proj.values():
-                nn.init.zeros_(lin.weight)
-                nn.init.zeros_(lin.bias)
         # Training: ``mask_logits`` keeps nothing for the backward pass and runs again during it
         # (activation checkpointing). Its per-point tensors are the decoder's largest: B objects x
         # N points x D/8 for every decoder pass of a clip (see ``TrainConfig.recompute_heads``).
@@ -255,60 +222,6 @@ class MaskDecoder(nn.Module):
         proto = proto / proto.norm(dim=-1, keepdim=True).clamp(min=1e-6)
         sim = torch.einsum("bld,bd->bl", centred, proto) * inv  # (B, L) in [-1, 1]
         return prior + self.proto_gain[m] * sim * has[:, None].float()
-
-    def score_evidence(self, fields: dict[str, torch.Tensor] | None, frame: "FrameFeatures") -> dict[str, torch.Tensor]:
-        """Per modality, (B, D): what the prompt fields hold, added to the object-score token
-        before the score head. Our addition: the field channels averaged onto the stride-16 tokens
-        and summed over them (how many tokens' worth of clicks, box and mask the modality holds),
-        log1p-compressed and projected.
-
-        Why: SAM2's score token must find a mask prompt's content by attending over the tokens,
-        and trained from scratch that reading comes late and not always. Of three from-scratch
-        runs of the recipe's stage 1, two never learned it: their scores were the same for a true
-        and an empty mask prompt, and after stage 2 every tracked LiDAR mask was judged absent
-        (docs/HISTORY.md, sessions 17-18). A token-level sum does not depend on how many points a
-        scan holds (each token holds a mean), so it reads the same on a decoded subset
-        (``train.decode_subset``).
-
-        Measured, and off in the shipped model and the recipe: its models read the carries, but
-        track the LiDAR worse (dev semi mask LiDAR 66.1 with every point decoded, 63.2 with half,
-        against 77.9 for a stage 1 that learned to read the mask on its own; session 19). A score
-        handed the sums need not read the dense prompt through the tokens, and the masks seem to
-        lose with it. ``train --both-masks`` teaches the reading through the data instead."""
-        if fields is None or self.evidence_proj is None:
-            return {}
-        pooled = pool_fields_to_tokens(fields, frame)
-        return {m: self.evidence_proj[m](torch.log1p(pooled[m].sum(1))) for m in pooled}
-
-    @staticmethod
-    def mask_evidence(logits: torch.Tensor) -> torch.Tensor:
-        """(B, K, ...) mask logits -> (B, 2): the peak logit over every candidate and pixel / point
-        (clamped to +-20, over 10) and log(1 + soft area), the summed sigmoid, meaned over the
-        candidates (over 5). Gradient stopped. With ``score_from_mask`` their projection is added to
-        the object-score token before the score head. Our addition.
-
-        Why: SAM2's score token must find a mask prompt's content by attending over the tokens, and
-        trained from scratch that reading comes late and not always: 5 of 7 stage-1 runs of the
-        recipe gave a LiDAR score the same for a true and an emptied mask prompt (``train.
-        score_reading``; docs/HISTORY.md, sessions 17-20). Their masks read it all the same, as the
-        prompt fields' mask gain puts the prompt into the logits from the first step: a blind run's
-        LiDAR peak logit is 6.97 with the true mask and 0.74 with it emptied (a reading run: 5.75 /
-        -0.12). So the score is handed what its own mask decoder says, where
-        ``score_evidence`` hands it the prompt. The gradient is stopped so that the score's loss
-        does not shape the masks; they are trained by the mask losses alone.
-
-        The area counts decoded points: on a decoded subset of a scan (``train.decode_subset``) it
-        is smaller by log(1 / share), 0.69 at 0.5, against a spread of ~1 between true and emptied
-        prompts; the peak does not depend on it.
-
-        Measured (session 21): 4 of 4 stage-1 runs with it read the LiDAR mask (without it 2 of
-        7). The recipe with it at ``--decode-points 0.5`` gave dev semi mask 72.1 / 79.5 (session
-        5's weights 72.6 / 78.3) and test 77.3 / 80.2; with every point its one run gave dev 68.2 /
-        77.0. On in the recipe's stage 1 and so in the weights shipped since session 24."""
-        lg = logits.detach().flatten(2)
-        peak = lg.amax(dim=(1, 2)).clamp(-20.0, 20.0) / 10.0
-        area = torch.log1p(torch.sigmoid(lg).sum(-1)).mean(1) / 5.0
-        return torch.stack([peak, area], dim=-1)
 
     def mask_logits(self, m: str, tokens: torch.Tensor, mask_tok: torch.Tensor, frame: "FrameFeatures", sel: slice,
                     fields: torch.Tensor | None) -> torch.Tensor:
@@ -338,7 +251,6 @@ class MaskDecoder(nn.Module):
         mask_tok = tok[:, n_mod + 1: n_mod + 1 + self.num_mask_tokens]
         sel = slice(1, None) if multimask else slice(0, 1)
         masks, ious, scores = {}, {}, {}
-        evidence = self.score_evidence(fields, frame)
         for m, part in zip(mods, feat.split(lengths, dim=1)):
             f = None if fields is None else fields[m]
             if self.recompute_heads and torch.is_grad_enabled():
@@ -348,10 +260,5 @@ class MaskDecoder(nn.Module):
                 logits = self.mask_logits(m, part, mask_tok, frame, sel, f)
             masks[m] = self.upscale[m].shape_masks(logits, frame)
             ious[m] = self.iou_head[m](iou_tok)[:, sel]
-            score_tok = tok[:, self.modalities.index(m)]
-            if m in evidence:
-                score_tok = score_tok + evidence[m]
-            if self.mask_evidence_proj is not None:
-                score_tok = score_tok + self.mask_evidence_proj[m](self.mask_evidence(masks[m]))
-            scores[m] = self.score_head[m](score_tok).squeeze(-1)
+            scores[m] = self.score_head[m](tok[:, self.modalities.index(m)]).squeeze(-1)
         return DecoderOutput(masks=masks, iou=ious, object_score=scores, mask_tokens=mask_tok[:, sel])

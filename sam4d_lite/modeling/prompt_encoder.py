@@ -27,24 +27,14 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from .common import LayerNorm2d
 from .prompt_fields import NUM_FIELDS, pool_fields_to_tokens, prompt_fields
 from .prompts import LABEL_PAD, ObjectPrompt
 from .sparse import SparseConv3d, SparseTensor, pool_to_voxels
 from .umpe import UMPE
 
 if TYPE_CHECKING:  # pragma: no cover
-    from .model import FrameFeatures
-
-
-class LayerNorm2d(nn.Module):
-    """LayerNorm over channels of a (B, C, H, W) map; keeps every object independent."""
-
-    def __init__(self, channels: int):
-        super().__init__()
-        self.norm = nn.LayerNorm(channels)
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return self.norm(x.permute(0, 2, 3, 1)).permute(0, 3, 1, 2)
+    from .frame import FrameFeatures
 
 
 class ImageMaskDownsampler(nn.Module):
