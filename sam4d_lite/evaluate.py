@@ -769,6 +769,11 @@ def write_results_md(out: dict, path: str | Path) -> Path:
 
 
 READING = """\
+- The shipped checkpoint does not yet track from memory: a tracked frame, decoded from the
+  memory-conditioned tokens alone, comes out empty, so every row scored over tracked frames is
+  near 0 and the ablations over them (Eq. 8, memory size) cannot differ. The prompted frame is
+  segmented (Table 1). `bench/decoder_diagnostics.py` measures where the memory's object identity
+  is lost (`memory_attention`, `dense_prompt_identity`).
 - The predictor is the paper's unless the run names extras: a prompted frame is decoded from its
   prompt, a tracked frame from the memory-conditioned tokens alone (memory-only tracking, as SAM2's
   video predictor), and the decoder's masks are returned, the image's upsampled bilinearly, with

@@ -5,8 +5,9 @@ that lowers the model's figures fails here, and so does a retrained checkpoint s
 its new figures in the README.
 
 Two sequences are not the README's eight: their figures scatter around the README's by a few
-points (the guard's own figures are printed, with ``-s``), and ``MARGIN`` is set to hold that
-scatter and not a real loss.
+points (the guard prints its own, with ``-s``), and ``MARGIN`` holds that scatter and not a real
+loss. The semi-supervised rows are 0 while the shipped model does not track from memory: there
+the guard fails a retrained model that tracks and is shipped without its new figures.
 """
 
 import re
@@ -18,7 +19,9 @@ from sam4d_lite import SAM4DPredictor
 from sam4d_lite.evaluate import CAMERA, MIN_PIXELS, MIN_POINTS, load_sequences, run_cross_modal, run_semi, select_objects
 
 README = Path(__file__).resolve().parents[1] / "README.md"
-MARGIN = 12.0  # mIoU points, either way
+# mIoU points, either way. The guard's two sequences scattered 1.4 and 3.0 points from the README's
+# eight on the cross-modal rows; 6 holds twice that and fails a halving of either figure.
+MARGIN = 6.0
 ROWS = {  # README row (protocol, metric) -> (guard row, key)
     ("semi-supervised, first-frame mask", "image mIoU"): (("semi", "mask", "img"), "image_miou"),
     ("semi-supervised, first-frame mask", "LiDAR mIoU"): (("semi", "mask", "img"), "lidar_miou"),
@@ -46,7 +49,7 @@ def test_the_readme_table_has_every_guarded_row():
 @pytest.fixture(scope="module")
 def guard_rows():
     seqs = load_sequences(None, "test", frames=20, max_sequences=2, progress=False)
-    seqs = [(s, select_objects(s, CAMERA, MIN_PIXELS, MIN_POINTS, 4)) for s in seqs]
+    seqs = [(s, select_objects(s, CAMERA, MIN_PIXELS, MIN_POINTS)) for s in seqs]  # every object, as the README
     pred = SAM4DPredictor.from_checkpoint()
     out = {("semi", "mask", "img"): run_semi(pred, seqs, CAMERA, ("mask",), progress=False)[0]}
     for r in run_cross_modal(pred, seqs, CAMERA, ("1-click",), progress=False):
@@ -60,7 +63,7 @@ def test_the_shipped_checkpoint_stays_near_the_readme_figures(guard_rows):
     for key, (row_key, metric) in ROWS.items():
         got = guard_rows[row_key][metric]
         lines.append(f"{key[0]}, {key[1]}: README {reported[key]:.1f}, guard {got:.1f}")
+        print(lines[-1])
         if abs(got - reported[key]) > MARGIN:
             bad.append(lines[-1])
-    print("\n".join(lines))
     assert not bad, f"more than {MARGIN} points from README.md: " + "; ".join(bad)
