@@ -188,9 +188,6 @@ def _memory_only(pred, seqs, S: int, t: int = 3) -> dict:
             **{k: dict(zip(names, np.round(v / max(n, 1), 3).tolist())) for k, v in sums.items()}}
 
 
-if __name__ == "__main__":
-    main()
-
 
 def _true_mask_prompts(fr, ids, S: int) -> list:
     from sam4d_lite.modeling.prompts import ModalityPrompt, ObjectPrompt
@@ -260,3 +257,7 @@ def _memory_attention(pred, seqs, t: int = 3) -> tuple[dict, dict]:
                 emb = dec.upscale[m](part, featst, None if fields is None else fields[m])
                 identity[name][m] = round(float(emb.std(0).mean() / emb.std(1).mean().clamp_min(1e-12)), 4)
     return attention, identity
+
+
+if __name__ == "__main__":
+    main()
