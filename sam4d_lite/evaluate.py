@@ -689,15 +689,22 @@ def findings(out) -> list[dict]:
     check("target: one LiDAR click gives image mIoU >= 50", None if c2 is None else c2 >= 50, f"image {_fmt(c2)}")
     semi = out["sections"].get("semi", {}).get("rows", [])
     if semi:
-        best = max(semi, key=lambda r: (r["image_miou"] or 0) + (r["lidar_miou"] or 0))
-        check("Table 2: a mask prompt is the best first-frame prompt", best["prompt"] == "mask",
+        def total(r):
+            return (r["image_miou"] or 0) + (r["lidar_miou"] or 0)
+
+        best = max(semi, key=total)
+        others = [total(r) for r in semi if r["prompt"] != "mask"]
+        mask_row = next((r for r in semi if r["prompt"] == "mask"), None)
+        # best by at least the tables' rounding: a tie (every row 0, say) is not a best prompt
+        check("Table 2: a mask prompt is the best first-frame prompt",
+              mask_row is not None and all(total(mask_row) >= o + 0.1 for o in others),
               f"best: {best['prompt']} (image {_fmt(best['image_miou'])}, LiDAR {_fmt(best['lidar_miou'])})")
     for mode in ("offline", "online"):
         rows = out["sections"].get(mode, {}).get("rows", [])
         if len(rows) > 1:
             first, last = rows[0], rows[-1]
             gain = (last["image_miou"] or 0) - (first["image_miou"] or 0) + (last["lidar_miou"] or 0) - (first["lidar_miou"] or 0)
-            check(f"Fig. 6: more prompted frames raise mIoU ({mode})", gain > 0,
+            check(f"Fig. 6: more prompted frames raise mIoU ({mode})", gain >= 0.1,  # the tables' rounding
                   f"image {_fmt(first['image_miou'])} -> {_fmt(last['image_miou'])}, "
                   f"LiDAR {_fmt(first['lidar_miou'])} -> {_fmt(last['lidar_miou'])} over {len(rows)} prompted frames")
     full = _row(out, "modality", variant="sam4d")
