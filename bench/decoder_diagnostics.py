@@ -245,7 +245,7 @@ def _memory_attention(pred, seqs, t: int = 3) -> tuple[dict, dict]:
             sparse, dense, fields = model.prompt_encoder(prompts, featst)
             if not fields_on and fields is not None:  # the paper's prompt path: no field anywhere
                 fields = None
-                dense = {m: model.prompt_encoder.encode_dense(prompts, featst)[m] for m in dense}
+                dense = model.prompt_encoder.encode_dense(prompts, featst)
             B = len(ids)
             feat = torch.cat([plain[m] + dense[m] for m in model.modalities], 1)
             pe = torch.cat([featst.pos[m].expand(B, -1, -1) for m in model.modalities], 1)

@@ -971,18 +971,26 @@ def recipe_summary(recipe: str, sets: Sequence[str], dirs: Sequence[Path], out: 
     for k, d in enumerate(dirs, 1):
         if not (d / "last.pt").is_file():
             break
-        st = load_checkpoint(d / "last.pt")
-        stages.append({"stage": k, "run": str(d), "steps": int(st["step"]), "train_seconds": st.get("train_seconds"),
-                       "peak_rss_mb": st.get("peak_rss_mb"), "train_config": st.get("train_config"),
-                       "machine": st.get("machine")})
+        stages.append({"stage": k, **_stage_entry(d, load_checkpoint(d / "last.pt"))})
     summary = {"recipe": recipe, "overrides": list(sets), "stages": stages,
                "train_seconds": round(sum(float(s["train_seconds"] or 0) for s in stages), 1),
                "peak_rss_mb": max((float(s["peak_rss_mb"] or 0) for s in stages), default=0.0)}
-    path = Path(out) / "training.json"
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(summary, indent=2, default=str))
-    os.replace(tmp, path)
+    _write_json(summary, Path(out) / "training.json")
     return summary
+
+
+def _stage_entry(run: Path, state: dict) -> dict:
+    """One stage of a training summary, from its checkpoint."""
+    return {"run": str(run), "steps": int(state["step"]), "train_seconds": state.get("train_seconds"),
+            "peak_rss_mb": state.get("peak_rss_mb"), "train_config": state.get("train_config"),
+            "machine": state.get("machine")}
+
+
+def _write_json(obj, path: Path) -> None:
+    """``path`` written whole or not at all (a temporary file, then a rename)."""
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(obj, indent=2, default=str))
+    os.replace(tmp, path)
 
 
 # glibc's malloc keeps a freed large block in its heap once a block of that size has been freed (its
@@ -1042,9 +1050,7 @@ def export_checkpoint(run_dir: str | Path, dest_dir: str | Path | None = None, *
                "train_config": state.get("train_config"), "machine": state.get("machine"),
                **{k: state[k] for k in ("recipe", "overrides", "ema_decay") if k in state}, **info}
     if len(runs) > 1:
-        summary["stages"] = [{"run": str(r), "steps": int(st["step"]), "train_seconds": st.get("train_seconds"),
-                              "peak_rss_mb": st.get("peak_rss_mb"), "train_config": st.get("train_config"),
-                              "machine": st.get("machine")} for r, st in zip(runs, stages)]
+        summary["stages"] = [_stage_entry(r, st) for r, st in zip(runs, stages)]
     save_model(dest_dir / DEFAULT_CHECKPOINT.name, model, summary=summary)
     rows, offset = [], 0
     for i, r in enumerate(runs):
@@ -1060,9 +1066,7 @@ def export_checkpoint(run_dir: str | Path, dest_dir: str | Path | None = None, *
         wr.writerows(rows)
     os.replace(tmp, dest_dir / "train_log.csv")
     plot_curves(dest_dir / "train_log.csv", dest_dir / "train_curves.png")
-    tmp = dest_dir / "training.json.tmp"
-    tmp.write_text(json.dumps(summary, indent=2, default=str))
-    os.replace(tmp, dest_dir / "training.json")
+    _write_json(summary, dest_dir / "training.json")
     return dest_dir / DEFAULT_CHECKPOINT.name
 
 
