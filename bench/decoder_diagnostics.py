@@ -26,9 +26,8 @@
    spread across tokens (how much of what the decoder sees differs from object to object).
 5. ``dense_prompt_identity``: for the true masks of frame 3 as mask prompts, the spread across
    objects of the decoder's per-pixel / per-point embeddings over their spread across pixels /
-   points, with the prompt fields (the kit's prompt encoding) and without (the paper's: the
-   stride-16 dense embedding alone). A tracked frame's object identity reaches the decoder the
-   second way, through stride-16 tokens.
+   points: how much of a stride-16 dense embedding reaches the pixels and points. A tracked
+   frame's object identity reaches the decoder the same way, through stride-16 tokens.
 """
 
 from __future__ import annotations
@@ -62,7 +61,7 @@ def main(argv=None) -> dict:
     guided_pred = SAM4DPredictor(model, extras=Extras(guided_upsampling=True))
     S = pred.image_size
     seqs = [E.within_lidar_range(s, model.config.point_range)
-            for s in E.load_sequences(None, "test", 20, a.sequences, progress=False)]
+            for s in E.load_sequences("test", 20, a.sequences, progress=False)]
 
     ceiling, frames = {}, {}
     for stride, guided in ((4, False), (2, False), (4, True)):
@@ -241,21 +240,16 @@ def _memory_attention(pred, seqs, t: int = 3) -> tuple[dict, dict]:
         prompts = _true_mask_prompts(ft, ids, S)
         plain = model.condition(featst, [[] for _ in ids])
         dec = model.mask_decoder
-        for name, fields_on in (("with_fields", True), ("without_fields", False)):
-            sparse, dense, fields = model.prompt_encoder(prompts, featst)
-            if not fields_on and fields is not None:  # the paper's prompt path: no field anywhere
-                fields = None
-                dense = model.prompt_encoder.encode_dense(prompts, featst)
-            B = len(ids)
-            feat = torch.cat([plain[m] + dense[m] for m in model.modalities], 1)
-            pe = torch.cat([featst.pos[m].expand(B, -1, -1) for m in model.modalities], 1)
-            queries = torch.cat([dec.output_tokens.expand(B, -1, -1), sparse], 1)
-            _, feat = dec.transformer(feat, pe, queries)
-            lengths = [featst.tokens[m].shape[1] for m in model.modalities]
-            identity[name] = {}
-            for m, part in zip(model.modalities, feat.split(lengths, dim=1)):
-                emb = dec.upscale[m](part, featst, None if fields is None else fields[m])
-                identity[name][m] = round(float(emb.std(0).mean() / emb.std(1).mean().clamp_min(1e-12)), 4)
+        sparse, dense = model.prompt_encoder(prompts, featst)
+        B = len(ids)
+        feat = torch.cat([plain[m] + dense[m] for m in model.modalities], 1)
+        pe = torch.cat([featst.pos[m].expand(B, -1, -1) for m in model.modalities], 1)
+        queries = torch.cat([dec.output_tokens.expand(B, -1, -1), sparse], 1)
+        _, feat = dec.transformer(feat, pe, queries)
+        lengths = [featst.tokens[m].shape[1] for m in model.modalities]
+        for m, part in zip(model.modalities, feat.split(lengths, dim=1)):
+            emb = dec.upscale[m](part, featst)
+            identity[m] = round(float(emb.std(0).mean() / emb.std(1).mean().clamp_min(1e-12)), 4)
     return attention, identity
 
 

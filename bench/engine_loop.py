@@ -8,7 +8,7 @@ the truth, so the cost of that choice can be measured:
 1. the first ``--sequences`` sequences of the train split, with their true labels;
 2. the same sequences pseudo-labelled by the data engine (noisy-oracle VFM, steps 1-3);
 3. two models trained from scratch with the same recipe, seed and steps, one on each label set
-   (stage 1 of the shipped checkpoint's recipe, ``train.RECIPES["lite-v2"]``, for ``--steps``
+   (stage 1 of the shipped checkpoint's recipe, ``train.RECIPES["lite-v3"]``, for ``--steps``
    steps: single frames with up to 24 objects, so that both learn within a few minutes;
    ``--labels pseudo`` applies the paper's masklet filter of supp. C.1);
 4. both evaluated on the test split against the *true* labels (Table 1's cross-modal prompts).
@@ -84,10 +84,10 @@ def main(argv=None) -> dict:
         reports.append(rep)
 
     test = [(s, E.select_objects(s, "FRONT", 100, 20, a.test_objects))
-            for s in E.load_sequences(None, "test", a.frames, a.test_sequences, progress=False)]
+            for s in E.load_sequences("test", a.frames, a.test_sequences, progress=False)]
     tables = {}
     for labels, data in (("truth", truth_dir), ("pseudo", pseudo_dir)):
-        tc = recipe_configs("lite-v2", [f"stage1.steps={a.steps}", "stage1.ckpt_every=25"])[0]
+        tc = recipe_configs("lite-v3", [f"stage1.steps={a.steps}", "stage1.ckpt_every=25"])[0]
         run = out / f"train_{labels}"
         ckpt, _ = train(tc, run, data=str(data) if labels == "truth" else None, labels=labels,
                         pseudo_dir=str(data) if labels == "pseudo" else None, resume=True, rerun=False)

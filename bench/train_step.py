@@ -1,14 +1,13 @@
 """Training speed of a recipe's stages, printed as JSON (DESIGN.md target: the shipped checkpoint's
 recipe within 90 minutes of a 2-core CPU, peak memory <= 6 GB).
 
-    python bench/train_step.py [--recipe lite-v2] [--steps 6] [--decode-points P] [--no-recompute-heads]
-                               [--freeze-encoders] [--stage-steps N1 N2 ...] [--sequences N]
+    python bench/train_step.py [--recipe lite-v3] [--steps 6] [--decode-points P] [--no-recompute-heads]
+                               [--stage-steps N1 N2 ...] [--sequences N]
 
-Times each stage of a training recipe (``sam4d_lite.train.RECIPES``; by default lite-v2, the shipped
-checkpoint's: single frames with up to 24 objects, then 6-frame clips with up to 8 objects tracked
+Times each stage of a training recipe (``sam4d_lite.train.RECIPES``; by default lite-v3, the shipped
+checkpoint's: single frames with up to 16 objects, then 6-frame clips with up to 8 objects tracked
 from memory) over the same clips, from the shipped weights, on freshly generated train-split
-sequences. ``--decode-points``, ``--no-recompute-heads`` and ``--freeze-encoders`` (this one in the
-stages after the first) change the recipe as ``train --set`` would; ``--stage-steps`` forecasts other
+sequences. ``--decode-points`` and ``--no-recompute-heads`` change the recipe as ``train --set`` would; ``--stage-steps`` forecasts other
 lengths. ``recipe_minutes`` is the stages' step counts times these means: a forecast of
 ``train_seconds``, not a measurement of a run (the clips of a run vary, and a stage with a curriculum
 starts on shorter clips). Steps are timed whole: the clip's reading, forward, backward and the
@@ -36,7 +35,6 @@ from sam4d_lite.train import (
     RecipeError,
     TrainConfig,
     cap_heap_growth,
-    frozen_encoders,
     peak_rss_mb,
     prepare_sequences,
     recipe_configs,
@@ -44,7 +42,7 @@ from sam4d_lite.train import (
 )
 from sam4d_lite.utils import machine_info
 
-RECIPE = "lite-v2"  # the shipped checkpoint's (sam4d_lite/checkpoints/training.json)
+RECIPE = "lite-v3"  # the shipped checkpoint's (sam4d_lite/checkpoints/training.json)
 STAGES = {f"stage{k}": stage for k, stage in enumerate(RECIPES[RECIPE], 1)}
 
 
@@ -54,8 +52,6 @@ def time_stage(tc: TrainConfig, seqs: list, steps: int) -> dict:
     model = build_sam4d(replace(config_from_dict(state["config"]), image_size=tc.image_size), variant=tc.variant)
     load_matching(model, state["model"])
     model.mask_decoder.recompute_heads = tc.recompute_heads
-    if tc.freeze_encoders:
-        frozen_encoders(model)
     model.train()
     opt = torch.optim.AdamW(model.parameters(), lr=1e-5)  # small: the weights stay near the shipped ones
     ds = ClipDataset(seqs, clip_len=tc.clip_len, max_objects=tc.max_objects, image_size=tc.image_size, seed=tc.seed,
@@ -66,7 +62,7 @@ def time_stage(tc: TrainConfig, seqs: list, steps: int) -> dict:
         t = time.perf_counter()
         rng = np.random.default_rng((tc.seed, step, 0))
         clip = ds.sample(rng)
-        loss, _ = run_clip(model, clip, rng, tc.sim, tc.weights, tc.recompute_encoders, tc.decode_points)
+        loss, _ = run_clip(model, clip, rng, tc.sim, tc.weights, tc.decode_points)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
@@ -75,7 +71,7 @@ def time_stage(tc: TrainConfig, seqs: list, steps: int) -> dict:
     sec = float(np.mean(times[1:]))
     return {"sec_per_step": round(sec, 3), "recipe_steps": tc.steps, "stage_minutes": round(sec * tc.steps / 60, 1),
             "clip_len": tc.clip_len, "max_objects": tc.max_objects, "decode_points": tc.decode_points,
-            "recompute_heads": tc.recompute_heads, "freeze_encoders": tc.freeze_encoders}
+            "recompute_heads": tc.recompute_heads}
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -85,7 +81,6 @@ def main(argv: list[str] | None = None) -> dict:
     p.add_argument("--decode-points", type=float, help="share of each scan's points decoded (default: the recipe's)")
     p.add_argument("--no-recompute-heads", dest="recompute_heads", action="store_const", const=False,
                    help="keep the decoder heads' activations in every stage (default: the recipe's choice)")
-    p.add_argument("--freeze-encoders", action="store_true", help="hold the encoders in the stages after the first")
     p.add_argument("--stage-steps", type=int, nargs="+", metavar="N",
                    help="the stages' step counts the forecast multiplies by (default: the recipe's)")
     p.add_argument("--sequences", type=int,
@@ -100,7 +95,6 @@ def main(argv: list[str] | None = None) -> dict:
         p.error(f"--stage-steps takes {n} counts for recipe {a.recipe}, got {len(a.stage_steps)}")
     sets = [f"decode_points={a.decode_points}"] if a.decode_points is not None else []
     sets += ["recompute_heads=false"] if a.recompute_heads is False else []
-    sets += [f"stage{k}.freeze_encoders=true" for k in range(2, n + 1) if a.freeze_encoders]
     sets += [f"stage{k}.steps={s}" for k, s in enumerate(a.stage_steps or [], 1)]
     try:
         configs = recipe_configs(a.recipe, sets)

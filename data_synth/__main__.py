@@ -16,7 +16,7 @@ from tqdm import tqdm
 
 from .config import PRESETS, SceneConfig
 from .generate import SceneBuilder
-from .io import save_frame, save_meta
+from .io import begin_sequence_folder, save_frame, save_meta
 from .sensors import BEAM_MODELS
 from .sequence import CAMERA_NAMES
 from .splits import SPLITS, get_split
@@ -61,7 +61,7 @@ def write_sequence(cfg: SceneConfig, out: Path, bar: tqdm) -> None:
     """Generate and write frame by frame (memory stays one frame), meta.json last."""
     builder = SceneBuilder(cfg)
     seq = builder.empty_sequence()
-    out.mkdir(parents=True, exist_ok=True)
+    begin_sequence_folder(out)
     names = list(seq.cameras)
     for i in range(cfg.num_frames):
         frame = builder.frame(i)
@@ -83,7 +83,10 @@ def cmd_generate(args) -> int:
     if args.lidar:
         overrides["lidar"] = args.lidar
     if args.size:
-        w, h = (int(x) for x in args.size.lower().split("x"))
+        try:
+            w, h = (int(x) for x in args.size.lower().split("x"))
+        except ValueError:
+            raise ValueError(f"--size: expected WxH such as 256x256, got {args.size!r}") from None
         overrides.update(image_width=w, image_height=h)
     many = len(seeds) > 1 or args.split is not None
     i, n = parse_shard(args.shard) if args.shard else (0, 1)
@@ -93,6 +96,8 @@ def cmd_generate(args) -> int:
     jobs = []
     for cfg in configs:
         folder = out / f"seed_{cfg.seed:04d}" if many else out
+        if folder.exists() and not folder.is_dir():
+            raise ValueError(f"--out: {folder} is a file, expected a folder (or a path to create one)")
         if (folder / "meta.json").exists() and not args.overwrite:
             continue  # complete already (meta.json is written last): resume a killed shard
         jobs.append((cfg, folder))
@@ -177,11 +182,14 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run a subcommand; bad input (a ``ValueError`` or ``OSError`` naming the argument or file)
+    is one line on stderr and exit code 2, argparse's code for a usage error."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except ValueError as e:
-        print(f"error: {e}", file=sys.stderr)
+    except (ValueError, OSError) as e:
+        print(f"{parser.prog} {args.cmd}: error: {' '.join(str(e).split())}", file=sys.stderr)
         return 2
 
 

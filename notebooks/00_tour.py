@@ -67,6 +67,10 @@ nb.print_table([{"component": k, "parameters": v} for k, v in predictor.model.pa
 # inside it (where a person would click). The prompt is in the *image* only, yet the model returns
 # a mask for the LiDAR points too: both modalities share one positional space (UMPE, notebook 03)
 # and one mask decoder (notebook 05). This is the cross-modal prompting of the paper's Table 1.
+# The shipped checkpoint does not yet segment from a click (README, Results: 0.0 on the test split),
+# so expect empty masks here and in the propagation below; it does track from a mask prompt
+# (`add_new_mask`, notebook 04). Exercise for the curious: give `fr0.instance_maps[CAMERA] == car`
+# as a mask instead and compare.
 nb.section("one click")
 try:
     car = choose_car(seq, CAMERA)

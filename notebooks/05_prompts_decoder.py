@@ -108,10 +108,10 @@ nb.image(strip, "figures/prompts")
 # the paper's predictor: the prompt goes to the prompt encoder, the decoder answers in both
 # modalities, and that is the output. What sam4d-lite adds beyond the paper is passed in as one
 # `extras.Extras` object, every rule off unless asked for, so that each can be measured against
-# the paper (`evaluate --extras NAME`). One of them concerns a click: an image click is a ray. The
-# prompt fields take it into the LiDAR as every point that projects near it: the car, the wall
-# behind it, the road in front. The LiDAR says which of them the pixel shows: the point nearest the
-# camera among those projecting within one stride-4 cell of the click (`extras.lift_clicks`).
+# the paper (`evaluate --extras NAME`). One of them concerns a click: an image click is a ray, and
+# every LiDAR point that projects near it lies on that ray: the car, the wall behind it, the road in
+# front. The LiDAR says which of them the pixel shows: the point nearest the camera among those
+# projecting within one stride-4 cell of the click (`extras.lift_clicks`).
 # `Extras(lift_clicks=True)` adds that point as a LiDAR click. Look at the yellow point in the 3D
 # view: where it sits says whether the lift found the car's surface; the table says what it did to
 # the masks of this one car (the evaluation measures it over many objects).
@@ -170,7 +170,7 @@ cam = seq.cameras["FRONT"]
 S = frame.camera.image_size  # the side the model image is resized to
 uv_model = camera_to_model_pixels(torch.tensor(img_click, dtype=torch.float32), S / cam.width, S / cam.height)
 prompt = ObjectPrompt({"img": ModalityPrompt(points=uv_model, labels=torch.tensor([1]))})
-sparse, dense, fields = model.prompt_encoder([prompt], frame)
+sparse, dense = model.prompt_encoder([prompt], frame)
 print(
     f"click at camera pixel {img_click[0].tolist()} -> model pixel {uv_model[0].numpy().round(2).tolist()} "
     f"(the {cam.width}x{cam.height} image is resized to {S}x{S})"
@@ -178,8 +178,6 @@ print(
 print(
     f"sparse prompt tokens {tuple(sparse.shape)} (click + LiDAR placeholder); dense: "
     + ", ".join(f"{m} {tuple(d.shape)}" for m, d in dense.items())
-    + "; prompt fields (sam4d-lite's addition, see sam4d_lite/modeling/prompt_fields.py): "
-    + ", ".join(f"{m} {tuple(f.shape)}" for m, f in (fields or {}).items())
 )
 out = model.track_step(frame, [prompt], [[]], multimask=True)
 cand_img = predictor.upsample_image_logits(out.all_masks["img"][0], frame) > 0  # (K, H, W), as the predictor returns them

@@ -6,7 +6,7 @@ one modality), sometimes a second frame gets corrective clicks, and the model tr
 from memory. Losses: focal x20 + dice on masks (only the best of several candidates), L1 on the
 predicted IoU, cross-entropy on the object score; a modality where the object is absent only
 learns "absent". `sam4d_lite/train.py` does this on a 2-core CPU, by named recipes: the shipped
-checkpoint came from `python -m sam4d_lite.train --recipe lite-v2`, the run below is the
+checkpoint came from `python -m sam4d_lite.train --recipe lite-v3`, the run below is the
 `classroom` recipe.
 
     python notebooks/07_training.py [--quick] [--save F | --serve | --connect]
@@ -158,8 +158,9 @@ rr.log(
 )
 
 # %% A short run: the classroom recipe. `T.RECIPES` names the kit's training runs, each a list of
-# stages of `TrainConfig` values: "lite-v2", the shipped checkpoint's, has two (single frames with
-# prompts, then clips tracked from memory); "classroom" has one, a *tiny* model (width 32, 64x64
+# stages of `TrainConfig` values: "lite-v3", the shipped checkpoint's, has three (single frames
+# with prompts; 3-frame clips that teach the memory readout, their first frame prompted by its
+# true mask; 4-frame clips tracked from memory); "classroom" has one, a *tiny* model (width 32, 64x64
 # images, 0.5 m voxels) on our one sequence, enough to see the machinery work and the loss move.
 # From the command line it is `python -m sam4d_lite.train --recipe classroom --out runs/classroom`,
 # and `--set steps=200` (or `--set stage2.lr=1e-3` in a recipe of several stages) changes a value,

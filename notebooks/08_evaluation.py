@@ -183,8 +183,8 @@ nb.figure(fig, "boundary_f")
 # %% At full scale, from the shell (any folder of sequences, or a named split generated on the fly):
 nb.section("the evaluate command")
 for protocol in ("cross-modal", "semi"):
-    print(f"python -m sam4d_lite.evaluate --split test --protocol {protocol} --json out/{protocol}.json")
-print("python -m sam4d_lite.evaluate --split test --protocol semi --variant no-ego --json out/no_ego.json")
+    print(f"python -m sam4d_lite.evaluate --data test --protocol {protocol} --json out/{protocol}.json")
+print("python -m sam4d_lite.evaluate --data test --protocol semi --variant no-ego --json out/no_ego.json")
 
 # %% Exercise 1: the boundary map. Complete `my_boundary_map(mask)`: a pixel is on the boundary when
 # it differs from its right, bottom or bottom-right neighbour (where that neighbour exists), as

@@ -2,7 +2,7 @@
 
 import os
 
-__version__ = "0.2.0"
+__version__ = "0.3.0"
 
 # MKL, the CPU build of torch's BLAS, promises bit-equal results from one run to the next only in
 # its conditional numerical reproducibility mode; otherwise a matrix product may take another code

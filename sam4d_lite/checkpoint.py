@@ -36,12 +36,31 @@ def atomic_torch_save(obj, path: str | Path) -> None:
         raise
 
 
-def config_from_dict(d: dict) -> SAM4DConfig:
+def remove_partial_writes(folder: str | Path) -> list[Path]:
+    """Delete the temporaries of ``atomic_torch_save`` calls that were killed (SIGKILL skips their
+    clean-up) in ``folder``; returns what was removed. The checkpoints themselves are whole."""
+    stale = sorted(Path(folder).glob(".*.pt.*.tmp"))
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale
+
+
+def config_from_dict(d: dict, source: str | Path | None = None) -> SAM4DConfig:
+    """The ``SAM4DConfig`` of a checkpoint's ``config`` dict; ``source`` (the file) heads the
+    message of the ``ValueError`` raised for fields this version does not know or bad values."""
+    where = f"{source}: " if source is not None else ""
+    if not isinstance(d, dict):
+        # a bad file is a ValueError, whatever is wrong in it (the readers' one contract)
+        raise ValueError(f"{where}checkpoint config must be a dict, got {type(d).__name__}")  # noqa: TRY004
     known = SAM4DConfig.__dataclass_fields__
     unknown = sorted(set(d) - set(known))
     if unknown:
-        raise ValueError(f"checkpoint config has unknown fields {unknown}; was it written by a newer sam4d-lite?")
-    return SAM4DConfig(**d)
+        raise ValueError(f"{where}checkpoint config has unknown fields {unknown}; was it written by a newer "
+                         "sam4d-lite?")
+    try:
+        return SAM4DConfig(**d)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{where}checkpoint config is not a valid SAM4DConfig ({e})") from None
 
 
 def save_model(path: str | Path, model: SAM4DLite, *, half: bool = False, **extra) -> None:
@@ -54,15 +73,28 @@ def save_model(path: str | Path, model: SAM4DLite, *, half: bool = False, **extr
     atomic_torch_save({"config": model.config.to_dict(), "model": state, **extra}, path)
 
 
+def _first_line(e: BaseException, limit: int = 160) -> str:
+    """``Type: first line of the message`` of an exception, for a one-line error."""
+    text = str(e).strip().splitlines()[0].split(". ")[0] if str(e).strip() else ""
+    return f"{type(e).__name__}: {text[:limit]}"
+
+
 def load_checkpoint(path: str | Path) -> dict:
+    """The dict of a checkpoint file, its config checked. A missing file raises
+    ``FileNotFoundError``; a truncated or corrupt file, one that is no sam4d-lite checkpoint, or one
+    whose config this version cannot build, a ``ValueError`` naming the file."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(
             f"checkpoint {path} not found; train one with `python -m sam4d_lite.train --out DIR` "
             f"or pass --checkpoint")
-    ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as e:  # a cut zip is a RuntimeError, a cut pickle an EOFError or UnpicklingError
+        raise ValueError(f"{path}: not a readable checkpoint (truncated or corrupt: {_first_line(e)})") from e
     if not isinstance(ckpt, dict) or "config" not in ckpt or "model" not in ckpt:
         raise ValueError(f"{path} is not a sam4d-lite checkpoint (expected keys 'config' and 'model')")
+    config_from_dict(ckpt["config"], source=path)
     return ckpt
 
 
@@ -71,12 +103,10 @@ def load_matching(model: torch.nn.Module, state: dict) -> list[str]:
     the model's tensors left as initialised. Starting a variant from another model's weights
     (a camera-only model from the full one: its LiDAR branch is dropped, and the decoder's
     per-modality output tokens change count) needs this; a plain resume uses the strict load.
-    A tensor grown along its last dimension keeps the old values in the overlap (a weight of a
-    new prompt-field channel starts as initialised, the others keep their training); an image
-    position embedding of another grid is resized to the model's."""
+    An image position embedding of another grid is resized to the model's."""
 
     own = model.state_dict()
-    take, partial, resized = {}, [], []
+    take, resized = {}, []
     for k, v in state.items():
         if k not in own:
             continue
@@ -87,19 +117,18 @@ def load_matching(model: torch.nn.Module, state: dict) -> list[str]:
             # resized as the image encoder itself resizes it for another input (bicubic).
             take[k] = F.interpolate(v.float(), size=own[k].shape[-2:], mode="bicubic", align_corners=False)
             resized.append(k)
-        elif own[k].ndim == v.ndim and own[k].ndim and own[k].shape[:-1] == v.shape[:-1]:
-            # Grown along the last dim (a new prompt-field channel appended): copy the overlap.
-            t = own[k].clone()
-            n = min(t.shape[-1], v.shape[-1])
-            t[..., :n] = v[..., :n]
-            take[k] = t
-            partial.append(k)
     model.load_state_dict(take, strict=False)
-    return sorted(set(own) - set(take)) + [k + " (partly)" for k in partial] + [k + " (resized)" for k in resized]
+    return sorted(set(own) - set(take)) + [k + " (resized)" for k in resized]
 
 
 def load_model(path: str | Path, device: str | torch.device = "cpu") -> SAM4DLite:
+    """The model of a checkpoint file, in eval mode; weights that do not fit the file's own
+    config raise a ``ValueError`` naming the file."""
     ckpt = load_checkpoint(path)
-    model = SAM4DLite(config_from_dict(ckpt["config"]))
-    model.load_state_dict(ckpt["model"])
+    model = SAM4DLite(config_from_dict(ckpt["config"], source=path))
+    try:
+        model.load_state_dict(ckpt["model"])
+    except RuntimeError as e:  # missing, unexpected or mis-shaped tensors
+        raise ValueError(f"{path}: weights do not match the checkpoint's own config "
+                         f"({_first_line(e)})") from e
     return model.to(device).eval()

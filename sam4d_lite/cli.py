@@ -1,7 +1,8 @@
 """The ``sam4d-lite`` command.
 
-    sam4d-lite demo                       generate a test scene, click once on a car, propagate,
-                                          print per-frame IoU, write a Rerun recording and a PNG
+    sam4d-lite demo                       generate a test scene, give a car's mask on frame 0,
+                                          propagate, print per-frame IoU, write a Rerun recording
+                                          and a PNG
     sam4d-lite train ...                  = python -m sam4d_lite.train ...
     sam4d-lite evaluate ...               = python -m sam4d_lite.evaluate ...
     sam4d-lite engine ...                 = python -m sam4d_lite.engine ...
@@ -19,6 +20,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+from .utils import one_line_errors
 
 
 def pick_click(instance_map: np.ndarray, inst_id: int) -> tuple[float, float]:
@@ -51,6 +54,13 @@ def choose_car(seq, camera: str, frame_idx: int = 0, min_pixels: int = 150, min_
     return best
 
 
+def _require_both_modalities(predictor, checkpoint: str | None, why: str) -> None:
+    """A ``ValueError`` naming ``checkpoint`` unless its model handles the camera and the LiDAR."""
+    if set(predictor.modalities) != {"img", "pts"}:
+        raise ValueError(f"--checkpoint {checkpoint or '(the shipped one)'}: a model of modalities "
+                         f"{list(predictor.modalities)}, expected both 'img' and 'pts' ({why})")
+
+
 def demo(argv: list[str]) -> int:
     import rerun as rr
     import torch
@@ -62,7 +72,7 @@ def demo(argv: list[str]) -> int:
     from .predictor import SAM4DPredictor
     from .viz import bev_image, log_masks, mask_annotation_context, overlay_masks, save_strip
 
-    p = argparse.ArgumentParser(prog="sam4d-lite demo", description="One click on a car, tracked in camera and LiDAR.")
+    p = argparse.ArgumentParser(prog="sam4d-lite demo", description="A car's mask on frame 0, tracked in camera and LiDAR.")
     p.add_argument("--seed", type=int, default=None, help="scene seed (default: the first test-split seed)")
     p.add_argument("--frames", type=int, default=30)
     p.add_argument("--checkpoint", default=None, help="default: the checkpoint shipped in the package")
@@ -72,20 +82,26 @@ def demo(argv: list[str]) -> int:
     a = p.parse_args(argv)
     torch.set_num_threads(max(1, torch.get_num_threads()))
     out = Path(a.out)
-    out.mkdir(parents=True, exist_ok=True)
     if not (a.save or a.serve or a.connect or getattr(a, "stdout", False)):
         a.save = str(out / "demo.rrd")  # headless by default: a recording to open with `rerun demo.rrd`
     seed = a.seed if a.seed is not None else split_seeds("test")[0]
 
-    t0 = time.perf_counter()
-    print(f"generating test scene seed={seed}, {a.frames} frames ...")
-    seq = generate_sequence(SceneConfig(seed=seed, num_frames=a.frames))
-    t_gen = time.perf_counter() - t0
-    predictor = SAM4DPredictor.from_checkpoint(a.checkpoint, device=a.device)
+    with one_line_errors(p.prog):  # the inputs are checked before anything is written
+        if out.exists() and not out.is_dir():
+            raise ValueError(f"--out: {out} is a file, expected a folder (or a path to create one)")
+        predictor = SAM4DPredictor.from_checkpoint(a.checkpoint, device=a.device)
+        _require_both_modalities(predictor, a.checkpoint, "the demo tracks the car in the camera and the LiDAR")
+        t0 = time.perf_counter()
+        print(f"generating test scene seed={seed}, {a.frames} frames ...")
+        seq = generate_sequence(SceneConfig(seed=seed, num_frames=a.frames))
+        t_gen = time.perf_counter() - t0
+    out.mkdir(parents=True, exist_ok=True)
     camera = "FRONT"
     car = choose_car(seq, camera)
-    u, v = pick_click(seq.frames[0].instance_maps[camera], car)
-    print(f"clicking on car instance {car} at pixel ({u:.0f}, {v:.0f}) in the {camera} image of frame 0")
+    # The car's mask on frame 0, as an annotator gives it (the semi-supervised protocol of Table 2):
+    # the shipped model segments from a mask prompt, not yet from a click (README, Results).
+    first = seq.frames[0].instance_maps[camera] == car
+    print(f"giving the mask of car instance {car} ({int(first.sum())} px) in the {camera} image of frame 0")
 
     rr.script_setup(a, "sam4d_lite_demo")
     from data_synth.view import log_sequence
@@ -95,7 +111,7 @@ def demo(argv: list[str]) -> int:
 
     t1 = time.perf_counter()
     state = predictor.init_state(seq, camera=camera)
-    predictor.add_new_points_or_box(state, frame_idx=0, obj_id=car, points=[[u, v]], labels=[1], modality="img")
+    predictor.add_new_mask(state, frame_idx=0, obj_id=car, mask=first, modality="img")
     rows, tiles, labels = [], [], []
     for t, obj_ids, logits in predictor.propagate_in_video(state):
         fr = seq.frames[t]
@@ -157,17 +173,16 @@ def _loopback_note(host: str) -> str:
 
 
 def _start_server(parser: argparse.ArgumentParser, seq_dir: str, start):
-    """Check DIR, then ``start()`` the app; bad input exits with the parser's usage error (code 2)."""
+    """Check DIR, then ``start()`` the app, which reads its inputs before its server starts; bad
+    input exits with one line ``PROG: error: ...`` and code 2."""
     from .apps import check_sequence_dir
 
-    try:
-        check_sequence_dir(seq_dir, "DIR")
-    except ValueError as e:
-        parser.error(f"argument {e}")
-    try:
+    with one_line_errors(parser.prog):
+        try:
+            check_sequence_dir(seq_dir, "DIR")
+        except ValueError as e:
+            raise ValueError(f"argument {e}") from None
         return start()
-    except ValueError as e:
-        parser.error(str(e))
 
 
 def annotate(argv: list[str]) -> int:
@@ -183,8 +198,15 @@ def annotate(argv: list[str]) -> int:
     a = p.parse_args(argv)
     from .apps.annotator import serve_annotator
 
-    app = _start_server(p, a.dir, lambda: serve_annotator(a.dir, host=a.host, port=a.port, camera=a.camera,
-                                                           checkpoint=a.checkpoint, device=a.device, export_dir=a.out))
+    def start():
+        from .predictor import SAM4DPredictor
+
+        predictor = SAM4DPredictor.from_checkpoint(a.checkpoint, device=a.device)
+        _require_both_modalities(predictor, a.checkpoint, "the annotator labels the camera and the LiDAR")
+        return serve_annotator(a.dir, host=a.host, port=a.port, camera=a.camera, predictor=predictor,
+                               export_dir=a.out)
+
+    app = _start_server(p, a.dir, start)
     banner = f"sam4d-lite annotate: open {app.url} (Ctrl+C to stop){_loopback_note(a.host)}"
     return _serve_until_interrupted(app.stop, [banner])
 

@@ -4,21 +4,24 @@
     python -m sam4d_lite.evaluate --data DIR --protocol cross-modal --checkpoint CKPT
     python -m sam4d_lite.evaluate --data DIR --protocol semi --extras guided_upsampling,lift_clicks
     python -m sam4d_lite.evaluate --data DIR --protocol semi --variant camera-only --checkpoint CAMERA_CKPT
-    python -m sam4d_lite.evaluate --all --split test --frames 30      # every table -> docs/RESULTS.md
+    python -m sam4d_lite.evaluate --all --data test --frames 30      # every table -> docs/RESULTS.md
 
-DIR is one sequence folder or a folder of them (``data_synth`` format); ``--split test --frames N``
-generates the named split instead. The predictor is the paper's (``SAM4DPredictor(model)``) unless
-``--extras NAME[,NAME]`` turns additions on (``extras.py``). Output: the table as markdown, with the
+DIR is one sequence folder or a folder of them (``data_synth`` format), or the name of a split
+(``data_synth.splits``: ``test``, ``dev``, ``val``, ...; the default is ``test``), generated with
+``--frames`` frames per sequence; a folder of that name, where one exists, is read instead. The
+predictor is the paper's (``SAM4DPredictor(model)``) unless ``--extras NAME[,NAME]`` turns
+additions on (``extras.py``). Output: the table as markdown, with the
 paper's Waymo figures beside ours, and every figure in the JSON, whose rows carry the keys
 ``prompt``, ``prompt_modality``, ``image_miou``, ``image_jf``, ``image_nmp``, ``lidar_miou``,
 ``lidar_nmp``; beside the rows it records ``predictor`` (every option and its value), ``extras``
 (the enabled extras' names), ``checkpoint_sha256``, ``lidar_scope`` and the sequences and objects
-scored.
+scored. The offline and online protocols also draw Fig. 6 beside the JSON (same name, ``.png``).
 
 Object selection (supp. C.1): objects seen in at least one frame by both the FRONT camera (>=
 ``MIN_PIXELS``) and the LiDAR (>= ``MIN_POINTS``), excluding the ground classes (road, lane
 marking, sidewalk, curb, terrain), whose pseudo-labels the paper also leaves out. LiDAR is scored
-on every point of the scan (``--lidar-scope model``: only the points inside the model's voxel grid).
+on every point of the scan, the points outside the model's voxel grid included (they are the
+model's cost to show: it cannot segment them).
 
 Simulated clicks are deterministic: the first click is the point deepest inside the object
 (image: largest distance to the mask border; LiDAR: the object's point nearest to its median),
@@ -40,6 +43,8 @@ import torch
 
 from .extras import Extras
 from .metrics import StreamScores, iou
+from .modeling.memory import MemoryBank
+from .predictor import SAM4DPredictor
 from .utils import machine_info
 
 GROUND_CLASSES = ("road", "lane_marking", "sidewalk", "curb", "terrain")
@@ -96,10 +101,9 @@ def within_lidar_range(seq, point_range):
     """The sequence as a model's LiDAR branch sees it: points outside ``point_range`` (the model's
     voxel grid, half-open per axis like ``geometry.voxelize``) removed with their labels.
 
-    The lite model's grid spans +-40 m, the simulated LiDAR reaches farther. By default every point
-    of the scan is scored (``--lidar-scope sensor``), so a far object's points count as missed;
-    ``--lidar-scope model`` scores only where the model can see, and selects objects by their
-    points in that range.
+    The lite model's grid spans +-40 m, the simulated LiDAR reaches farther. The evaluation scores
+    every point of the scan, so a far object's points count as missed; the benchmarks use this to
+    measure the model where it can see.
     """
     lo = np.array([r[0] for r in point_range], np.float32)
     hi = np.array([r[1] for r in point_range], np.float32)
@@ -554,8 +558,8 @@ def extras_table(rows: list[dict]) -> str:
 
 
 def run_all(args) -> dict:
-    """Every table of the paper at lite scale (Tables 1-6, Fig. 6) and the extras ablation -> one
-    dict of sections.
+    """Every table of the paper at lite scale (Tables 1-6, Fig. 6), the memory-size ablation and the
+    extras ablation -> one dict of sections.
 
     Each section: ``title``, ``paper`` (which table), ``rows`` (the JSON rows), ``table``
     (markdown), and ``note`` where a model was missing or stood in for another. The main tables
@@ -563,26 +567,17 @@ def run_all(args) -> dict:
     """
     from tqdm import tqdm
 
-    quiet = args.quiet
-    seqs_raw = load_sequences(args.data, args.split, args.frames, args.max_sequences, progress=not quiet)
     full = _predictor(args, args.checkpoint, "sam4d")
-
-    def sel(raw):
-        if args.lidar_scope == "model":  # one scope for every model compared: the full model's grid
-            raw = [within_lidar_range(s, full.model.config.point_range) for s in raw]
-        return [(s, select_objects(s, CAMERA, MIN_PIXELS, MIN_POINTS, args.max_objects)) for s in raw]
-
-    seqs = sel(seqs_raw)
+    seqs = _selected(load_sequences(args.data, args.frames, args.max_sequences), args.max_objects)
     out = {"checkpoint": str(args.checkpoint or "shipped"), **_record(full, args),
-           "data": f"--data {args.data}" if args.data else f"{args.split or 'test'} split", "num_sequences": len(seqs),
+           "data": f"--data {args.data or 'test'}", "num_sequences": len(seqs),
            "num_objects": sum(len(o) for _, o in seqs), "frames": args.frames, "sections": {},
            "machine": machine_info()}
-    sec = out["sections"]
-    bar = tqdm(total=9, desc="evaluate --all", disable=quiet)
+    bar = tqdm(total=10, desc="evaluate --all")
 
     def add(key, title, paper, rows, protocol, note=None, table=None):
-        sec[key] = dict(title=title, paper=paper, rows=rows, table=table or markdown_table(protocol, rows, "sam4d"),
-                        note=note)
+        out["sections"][key] = dict(title=title, paper=paper, rows=rows, note=note,
+                                    table=table or markdown_table(protocol, rows, "sam4d"))
         bar.update(1)
 
     cross = run_cross_modal(full, seqs, CAMERA, progress=False)
@@ -593,18 +588,41 @@ def run_all(args) -> dict:
     for mode in ("offline", "online"):
         interactive[mode] = run_interactive(full, seqs, CAMERA, mode, max_prompted=MAX_PROMPTED, progress=False)
         add(mode, f"{mode.capitalize()} interactive stream segmentation", "Fig. 6", interactive[mode], mode)
-    fig = Path(args.results_dir) / "fig6_interactive.png"
+    fig = Path(args.all) / "fig6_interactive.png"
     plot_interactive(interactive, fig)
     out["figures"] = {"fig6": fig.name}
-
     mask_row = next(r for r in semi if r["prompt"] == "mask")
+    _ablations(args, full, seqs, mask_row, add)
+    rows = extras_ablation(full, seqs, mask_row, cross)
+    add("extras", "The predictor's extras, one at a time and all together", "Beyond the paper", rows, "variant",
+        "same weights in every row; 'paper' is SAM4DPredictor(model), the others add "
+        "SAM4DPredictor(model, extras=Extras(...)) with the named rules on (sam4d_lite/extras.py)",
+        table=extras_table(rows))
+    bar.close()
+    out["findings"] = findings(out)
+    return out
 
-    def semi_mask(pred, on, variant, **kw):  # Tables 3-6 compare models on the first-frame mask
+
+def _selected(raw: list, max_objects: int | None) -> list:
+    """(sequence, its scored objects) pairs (``select_objects``)."""
+    return [(s, select_objects(s, CAMERA, MIN_PIXELS, MIN_POINTS, max_objects)) for s in raw]
+
+
+class PromptedOnlyBank(MemoryBank):
+    """The memory-size ablation's bank: the prompted frames alone (M), no unprompted frame (N = 0)."""
+
+    def select(self, frame_idx: int, reverse: bool = False) -> list:
+        return [e for e in super().select(frame_idx, reverse) if e.is_prompted]
+
+
+def _ablations(args, full, seqs: list, mask_row: dict, add) -> None:
+    """Tables 3-6 and the memory size, each on the first-frame mask of the semi-supervised protocol."""
+
+    def semi_mask(pred, on, variant, **kw):
         return dict(run_semi(pred, on, CAMERA, ("mask",), progress=False, **kw)[0], variant=variant)
 
     # Table 4: input modality.
-    rows, notes = [dict(mask_row, variant="sam4d")], []
-    single = {}
+    rows, notes, single = [dict(mask_row, variant="sam4d")], [], {}
     for v in ("camera-only", "lidar-only"):
         path = _variant_path(v)
         if path is None:
@@ -619,9 +637,9 @@ def run_all(args) -> dict:
     add("modality", "Input modality (first-frame mask)", "Table 4", rows, "variant", "; ".join(notes) or None)
 
     # Table 3: generalisation to the nuscenes-like preset.
-    nus = sel(load_sequences(args.data_nuscenes, "test-nuscenes", args.frames, args.max_sequences, progress=False))
-    rows = [semi_mask(full, nus, "zero-shot")]
-    path, note = _variant_path("nuscenes"), None
+    nus = _selected(load_sequences("test-nuscenes", args.frames, args.max_sequences, progress=False),
+                    args.max_objects)
+    rows, path, note = [semi_mask(full, nus, "zero-shot")], _variant_path("nuscenes"), None
     if path is not None:
         rows.append(semi_mask(_predictor(args, str(path), "sam4d"), nus, "fine-tuned"))
     else:
@@ -631,11 +649,9 @@ def run_all(args) -> dict:
 
     # Table 5: input resolution.
     def res_label(pred) -> str:
-        cfg = pred.model.config
-        return f"{cfg.image_size}px / {cfg.voxel_size} m"
+        return f"{pred.model.config.image_size}px / {pred.model.config.voxel_size} m"
 
-    rows = [dict(mask_row, variant=res_label(full), paper_key="high-res")]
-    path, note = _variant_path("low-res"), None
+    rows, path, note = [dict(mask_row, variant=res_label(full), paper_key="high-res")], _variant_path("low-res"), None
     if path is not None:
         lo = _predictor(args, str(path), "sam4d")
         rows.insert(0, dict(semi_mask(lo, seqs, res_label(lo)), paper_key="low-res"))
@@ -649,15 +665,14 @@ def run_all(args) -> dict:
     add("ego_motion", "Ego-motion in memory attention (first-frame mask)", "Table 6", rows, "variant",
         "same weights in both rows; 'no-ego' leaves the memory's positions (Eq. 8) where they were recorded")
 
-    # Beyond the paper: the extras, each alone and all together, against the paper's predictor.
-    rows = extras_ablation(full, seqs, mask_row, cross)
-    add("extras", "The predictor's extras, one at a time and all together", "Beyond the paper", rows, "variant",
-        "same weights in every row; 'paper' is SAM4DPredictor(model), the others add "
-        "SAM4DPredictor(model, extras=Extras(...)) with the named rules on (sam4d_lite/extras.py)",
-        table=extras_table(rows))
-    bar.close()
-    out["findings"] = findings(out)
-    return out
+    # Memory size (Sec. 4.2's N unprompted + M prompted frames): the prompted frames alone.
+    cfg = full.model.config
+    prompted = SAM4DPredictor(full.model, device=full.device, bank_cls=PromptedOnlyBank, non_overlap=full.non_overlap,
+                              extras=full.extras)
+    rows = [semi_mask(prompted, seqs, f"N=0, M={cfg.max_prompted}"),
+            dict(mask_row, variant=f"N={cfg.max_unprompted}, M={cfg.max_prompted}")]
+    add("memory_size", "Memory size (first-frame mask)", "Sec. 4.2", rows, "variant",
+        "same weights in both rows; N=0 keeps only the prompted frames' memory")
 
 
 def _row(out, section, variant=None, prompt=None, modality=None):
@@ -707,6 +722,12 @@ def findings(out) -> list[dict]:
             check(f"Fig. 6: more prompted frames raise mIoU ({mode})", gain >= 0.1,  # the tables' rounding
                   f"image {_fmt(first['image_miou'])} -> {_fmt(last['image_miou'])}, "
                   f"LiDAR {_fmt(first['lidar_miou'])} -> {_fmt(last['lidar_miou'])} over {len(rows)} prompted frames")
+    _ablation_findings(out, check, get)
+    return res
+
+
+def _ablation_findings(out, check, get) -> None:
+    """``findings`` of Tables 3-6 and the memory size."""
     full = _row(out, "modality", variant="sam4d")
     cam, lid, proj = (_row(out, "modality", variant=v) for v in ("camera-only", "lidar-only", "sam2-project"))
     def beats(a, b):
@@ -740,7 +761,15 @@ def findings(out) -> list[dict]:
         check("Table 6: ego-motion cuts LiDAR NMP by >= 15%", cut >= 0.15,
               f"NMP {ne['lidar_nmp']} -> {eg['lidar_nmp']} ({100 * cut:.0f}% fewer); "
               f"LiDAR mIoU {_fmt(ne['lidar_miou'])} -> {_fmt(eg['lidar_miou'])}")
-    return res
+    mem = out["sections"].get("memory_size", {}).get("rows", [])
+    if len(mem) == 2:
+        small, big = mem
+        d = ((big["image_miou"] or 0) + (big["lidar_miou"] or 0) - (small["image_miou"] or 0)
+             - (small["lidar_miou"] or 0)) / 2
+        check("target: a memory of the prompted frames alone is worse than N + M frames by >= 3 mIoU points",
+              d >= 3, f"{small['variant']}: {_fmt(small['image_miou'])} / {_fmt(small['lidar_miou'])}, "
+              f"{big['variant']}: {_fmt(big['image_miou'])} / {_fmt(big['lidar_miou'])} "
+              f"(image / LiDAR mIoU, mean gain {d:+.1f})")
 
 
 def write_results_md(out: dict, path: str | Path) -> Path:
@@ -753,8 +782,7 @@ def write_results_md(out: dict, path: str | Path) -> Path:
          f"{out['frames']} frames ({out.get('data', 'test split')}; Table 3 on the test-nuscenes split), with "
          + (f"the predictor plus the extras {', '.join(out['extras'])}" if out.get("extras")
             else "the paper's predictor (no extras)") + ". LiDAR is scored "
-         + ("inside the model's voxel grid (+-40 m; `--lidar-scope sensor` scores every point). "
-            if out.get("lidar_scope") == "model" else "on every point of the scan. ")
+         + "on every point of the scan. "
          + "The paper's figures are on "
          "Waymo-4DSeg with a model 100x larger trained for 44k steps on GPUs; ours are a 2-core-CPU model on "
          "synthetic streets, so compare directions and gaps, not absolute numbers.", "",
@@ -776,11 +804,11 @@ def write_results_md(out: dict, path: str | Path) -> Path:
 
 
 READING = """\
-- The shipped checkpoint does not yet track from memory: a tracked frame, decoded from the
-  memory-conditioned tokens alone, comes out empty, so every row scored over tracked frames is
-  near 0 and the ablations over them (Eq. 8, memory size) cannot differ. The prompted frame is
-  segmented (Table 1). `bench/decoder_diagnostics.py` measures where the memory's object identity
-  is lost (`memory_attention`, `dense_prompt_identity`).
+- The shipped checkpoint tracks in the image from memory alone, a little (the first-frame mask
+  row), and its tracked LiDAR masks stay nearly empty. It does not segment from a click or a box:
+  the rows of those prompts are near 0 on their own frame (Table 1) and so over the stream. A
+  mask prompt is segmented, and tracked from there. `bench/decoder_diagnostics.py` measures how far
+  the memory reaches (`memory_only`, `memory_attention`, `dense_prompt_identity`).
 - The predictor is the paper's unless the run names extras: a prompted frame is decoded from its
   prompt, a tracked frame from the memory-conditioned tokens alone (memory-only tracking, as SAM2's
   video predictor), and the decoder's masks are returned, the image's upsampled bilinearly, with
@@ -797,28 +825,27 @@ READING = """\
   shutter, true labels instead of pseudo-labels. The object count is small, so a few points
   between rows are within the noise of the run.
 - LiDAR is scored on every point of the scan, including points beyond the model's +-40 m voxel
-  grid, which the model cannot segment (`--lidar-scope model` scores only inside the grid).
+  grid, which the model cannot segment.
 """
 
 # ---------------------------------------------------------------------------------- CLI
 
 
-def load_sequences(data: str | None, split: str | None, frames: int, max_sequences: int | None,
-                   progress: bool = True):
+def load_sequences(data: str | None, frames: int, max_sequences: int | None, progress: bool = True):
+    """``--data``: a sequence folder, a folder of them, or a split's name (generated; None: test)."""
     from data_synth import SceneConfig, generate_sequence, load_sequence
+    from data_synth.splits import SPLITS, get_split
 
-    if data:
+    if data and not (data in SPLITS and not Path(data).exists()):
         root = Path(data)
         if not root.exists():
-            raise ValueError(f"--data {data}: no such folder")
+            raise ValueError(f"--data {data}: no such folder, and not a split ({', '.join(SPLITS)})")
         dirs = [root] if (root / "meta.json").is_file() else sorted(p for p in root.iterdir() if (p / "meta.json").is_file())
         if not dirs:
             raise ValueError(f"--data {data}: no sequence folders (with meta.json) found")
         dirs = dirs[:max_sequences] if max_sequences else dirs
         return [load_sequence(d) for d in dirs]
-    from data_synth.splits import get_split
-
-    sp = get_split(split or "test")
+    sp = get_split(data or "test")
     from tqdm import tqdm
 
     return [generate_sequence(SceneConfig.from_preset(sp.preset, seed=s, num_frames=frames))
@@ -862,15 +889,13 @@ def _predictor(args, checkpoint: str | None, variant: str):
 def _record(predictor, args) -> dict:
     """What the JSON records of the run's main predictor beside its rows."""
     return {"predictor": predictor.options(), "extras": predictor.extras.enabled(),
-            "checkpoint_sha256": checkpoint_sha256(args.checkpoint), "lidar_scope": args.lidar_scope}
+            "checkpoint_sha256": checkpoint_sha256(args.checkpoint), "lidar_scope": "sensor"}
 
 
 def evaluate(args) -> dict:
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    seqs_raw = load_sequences(args.data, args.split, args.frames, args.max_sequences, progress=not args.quiet)
+    seqs_raw = load_sequences(args.data, args.frames, args.max_sequences)
     predictor = _predictor(args, args.checkpoint, args.variant)
-    if args.lidar_scope == "model":
-        seqs_raw = [within_lidar_range(s, predictor.model.config.point_range) for s in seqs_raw]
     seqs = [(s, select_objects(s, CAMERA, MIN_PIXELS, MIN_POINTS, args.max_objects)) for s in seqs_raw]
     n_obj = sum(len(o) for _, o in seqs)
     if args.variant in ("camera-only",) and predictor.modalities != ("img",):
@@ -879,15 +904,15 @@ def evaluate(args) -> dict:
         raise ValueError("--variant lidar-only needs a LiDAR-only checkpoint (train with --variant lidar-only)")
     kinds = args.prompts or (("1-click", "3-click", "box") if args.protocol == "cross-modal" else PROMPTS)
     if args.protocol == "cross-modal":
-        rows = run_cross_modal(predictor, seqs, CAMERA, kinds, progress=not args.quiet)
+        rows = run_cross_modal(predictor, seqs, CAMERA, kinds, progress=True)
     elif args.protocol == "semi":
-        rows = run_semi(predictor, seqs, CAMERA, kinds, progress=not args.quiet,
+        rows = run_semi(predictor, seqs, CAMERA, kinds, progress=True,
                         project=args.variant == "sam2-project")
     else:
         rows = run_interactive(predictor, seqs, CAMERA, args.protocol, max_prompted=MAX_PROMPTED,
-                               progress=not args.quiet)
-        if args.plot:
-            plot_interactive({args.protocol: rows}, args.plot)
+                               progress=True)
+        if args.json:
+            plot_interactive({args.protocol: rows}, Path(args.json).with_suffix(".png"))
     for r in rows:
         r["variant"] = args.variant
     return {"protocol": args.protocol, "variant": args.variant, "checkpoint": str(args.checkpoint or "shipped"),
@@ -905,8 +930,7 @@ def _extras_arg(text: str) -> Extras:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sam4d_lite.evaluate", description=__doc__.split("\n")[0])
-    p.add_argument("--data", help="a sequence folder or a folder of them")
-    p.add_argument("--split", default=None, help="generate this split instead of --data (default test)")
+    p.add_argument("--data", help="a sequence folder, a folder of them, or a split to generate (default: test)")
     p.add_argument("--frames", type=int, default=30, help="frames per generated sequence")
     p.add_argument("--max-sequences", type=int, default=None)
     p.add_argument("--max-objects", type=int, default=None, help="per sequence")
@@ -916,41 +940,49 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--prompts", nargs="+", choices=PROMPTS, default=None)
     p.add_argument("--extras", type=_extras_arg, default=Extras(), metavar="NAME[,NAME]",
                    help=f"turn the predictor's extras on ({', '.join(Extras.names())}; default: none, the paper's)")
-    p.add_argument("--lidar-scope", choices=("sensor", "model"), default="sensor",
-                   help="score every LiDAR point of the scan (sensor, the default) or only those inside the "
-                        "model's voxel grid (model)")
-    p.add_argument("--json", help="write every figure here")
-    p.add_argument("--plot", help="offline/online: write Fig. 6 as this PNG")
-    p.add_argument("--quiet", action="store_true")
-    p.add_argument("--all", action="store_true",
+    p.add_argument("--json", help="write every figure here (offline/online: Fig. 6 beside it, as .png)")
+    p.add_argument("--all", nargs="?", const="docs", default=None, metavar="DIR",
                    help="run every table (1-6, Fig. 6, the extras) and write RESULTS.md, results.json and the "
-                        "figure to --results-dir; the ablation models are taken from "
+                        "figure to DIR (default docs); the ablation models are taken from "
                         f"{VARIANTS_DIR.parent.name}/{VARIANTS_DIR.name}/")
-    p.add_argument("--results-dir", default="docs", help="--all: where RESULTS.md and its figure go")
-    p.add_argument("--data-nuscenes", default=None,
-                   help="--all, Table 3: sequences of the new domain (default: generate the test-nuscenes split)")
     p.add_argument("--device", default="cpu")
     a = p.parse_args(argv)
-    if a.all:
-        res = run_all(a)
-        res["reading"] = READING
-        for s in res["sections"].values():
-            print(f"\n{s['paper']}: {s['title']}\n\n{s['table']}")
-        print("\n" + "\n".join(f"- {f['claim']}: {f['ours']} -> {f['holds']}" for f in res["findings"]))
-        md = write_results_md(res, Path(a.results_dir) / "RESULTS.md")
-        js = Path(a.json) if a.json else Path(a.results_dir) / "results.json"
-        js.parent.mkdir(parents=True, exist_ok=True)
-        js.write_text(json.dumps(res, indent=2))
-        print(f"\nwrote {md} and {js}")
+    from .checkpoint import config_from_dict, load_checkpoint
+    from .predictor import DEFAULT_CHECKPOINT
+    from .utils import one_line_errors
+
+    # Bad input (a folder, a sequence, a checkpoint) ends in one line, before anything is written.
+    with one_line_errors(p.prog):
+        ckpt = a.checkpoint or DEFAULT_CHECKPOINT
+        mods = config_from_dict(load_checkpoint(ckpt)["config"], source=ckpt).modalities
+        # SAM2 + Project takes the image masks of a camera-only or a full model; --all, the full one.
+        fits = {"camera-only": [("img",)], "lidar-only": [("pts",)], "sam2-project": [("img",), ("img", "pts")]}
+        fits = [("img", "pts")] if a.all is not None else fits.get(a.variant, [("img", "pts")])
+        if tuple(mods) not in fits:
+            what = "--all" if a.all is not None else f"--variant {a.variant}"
+            raise ValueError(f"--checkpoint {ckpt}: a model of modalities {list(mods)}; {what} needs "
+                             + " or ".join(str(list(m)) for m in fits))
+        if a.all is not None:
+            res = run_all(a)
+            res["reading"] = READING
+            for s in res["sections"].values():
+                print(f"\n{s['paper']}: {s['title']}\n\n{s['table']}")
+            print("\n" + "\n".join(f"- {f['claim']}: {f['ours']} -> {f['holds']}" for f in res["findings"]))
+            md = write_results_md(res, Path(a.all) / "RESULTS.md")
+            js = Path(a.json) if a.json else Path(a.all) / "results.json"
+            js.parent.mkdir(parents=True, exist_ok=True)
+            js.write_text(json.dumps(res, indent=2))
+            print(f"\nwrote {md} and {js}")
+            return 0
+        res = evaluate(a)
+        ex = f", extras {', '.join(res['extras'])}" if res["extras"] else ""
+        print(f"\n{a.protocol} — variant {a.variant}{ex}, {res['num_objects']} objects in {res['num_sequences']} "
+              "sequences\n")
+        print(markdown_table(a.protocol, res["rows"], a.variant))
+        if a.json:
+            Path(a.json).parent.mkdir(parents=True, exist_ok=True)
+            Path(a.json).write_text(json.dumps(res, indent=2))
         return 0
-    res = evaluate(a)
-    ex = f", extras {', '.join(res['extras'])}" if res["extras"] else ""
-    print(f"\n{a.protocol} — variant {a.variant}{ex}, {res['num_objects']} objects in {res['num_sequences']} sequences\n")
-    print(markdown_table(a.protocol, res["rows"], a.variant))
-    if a.json:
-        Path(a.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.json).write_text(json.dumps(res, indent=2))
-    return 0
 
 
 if __name__ == "__main__":

@@ -93,3 +93,15 @@ def lift_clicks(uv: torch.Tensor, frame: FrameFeatures) -> tuple[torch.Tensor, t
         return frame.points.new_zeros((0, 3)), torch.zeros(0, dtype=torch.long)
     return torch.stack(pts), torch.tensor(which, dtype=torch.long)
 
+
+
+def lifted_prompt(call, frame: FrameFeatures):
+    """``Extras.lift_clicks`` on one object's prompt (an ``ObjectPrompt``): its image clicks also
+    given to the LiDAR, when the LiDAR has no click or box of its own."""
+    img, pts = call.by_modality.get("img"), call.by_modality.get("pts")
+    if img is None or img.points is None or (pts is not None and (pts.points is not None or pts.box is not None)):
+        return call
+    xyz, which = lift_clicks(img.points, frame)
+    if len(which):
+        call.get("pts").points, call.get("pts").labels = xyz, img.labels[which]
+    return call

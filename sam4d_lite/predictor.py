@@ -37,7 +37,7 @@ import torch
 import torch.nn.functional as F
 
 from .modeling import geometry
-from .extras import Extras, lift_clicks
+from .extras import Extras, lifted_prompt
 from .guided_upsampling import GuidedFilter
 from .modeling.memory import MemoryBank
 from .modeling.frame import NO_OBJ_LOGIT, FrameFeatures, FrameInput, TrackOutput, camera_to_model_pixels
@@ -277,8 +277,8 @@ class SAM4DPredictor:
                 if (mp is not None and mp.mask is not None) or (mp is None and res.object_score[m] <= 0):
                     continue
                 call.get(m).mask = torch.sigmoid(res.logits[m].float().to(self.device))
-        if self.extras.lift_clicks:
-            call = self._lifted(call, frame)
+        if self.extras.lift_clicks and "pts" in self.modalities:
+            call = lifted_prompt(call, frame)
         cond = self.model.condition(frame, [obj.bank.select(frame_idx)])
         out = self.model.decode(frame, [call], cond, multimask=_single_click(call))
         given = {}
@@ -290,19 +290,6 @@ class SAM4DPredictor:
         obj.bank.add(self.model.encode_memory(frame, out, is_prompted=True, masks=given or None)[0])
         obj.results[frame_idx] = _result(out, 0, is_prompted=True)
         return self._frame_outputs(state, frame_idx)
-
-    def _lifted(self, call: ObjectPrompt, frame: FrameFeatures) -> ObjectPrompt:
-        """``Extras.lift_clicks``: the image clicks of ``call`` also given to the LiDAR, when the
-        LiDAR has no click or box of its own."""
-        img, pts = call.by_modality.get("img"), call.by_modality.get("pts")
-        if "pts" not in self.modalities or img is None or img.points is None:
-            return call
-        if pts is not None and (pts.points is not None or pts.box is not None):
-            return call
-        xyz, which = lift_clicks(img.points, frame)
-        if len(which):
-            call.get("pts").points, call.get("pts").labels = xyz, img.labels[which]
-        return call
 
     # ------------------------------------------------------------------------------ tracking
     @torch.inference_mode()

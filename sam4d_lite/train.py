@@ -56,7 +56,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .checkpoint import atomic_torch_save, config_from_dict, load_checkpoint, load_matching
+from .checkpoint import atomic_torch_save, config_from_dict, load_checkpoint, load_matching, remove_partial_writes
 from .modeling.memory import MemoryBank
 from .modeling.frame import TrackOutput
 from .modeling.model import SAM4DConfig, SAM4DLite, build_sam4d, mask_to_logits
@@ -316,23 +316,6 @@ def teacher_forcing_at(step: int, tc: TrainConfig) -> float:
     return tc.sim.teacher_forcing * max(0.0, 1.0 - step / (2 / 3 * tc.steps))
 
 
-def frozen_encoders(model: SAM4DLite) -> list[torch.nn.Parameter]:
-    """Hold the image and LiDAR encoders' weights (``TrainConfig.freeze_encoders``); returns them.
-
-    Our option, not the paper's (SAM4D trains every part in every stage): a second stage that
-    learns to track need not move the encoders. With their weights out of the graph autograd
-    records nothing inside them, so the backward pass skips them and keeps none of their
-    activations. UMPE's depth head, which reads the image features, still trains; AdamW skips a
-    parameter whose gradient stays None, weight decay included."""
-    frozen = []
-    for name in ("image_encoder", "lidar_encoder"):
-        enc = getattr(model, name, None)
-        if enc is not None:
-            enc.requires_grad_(False)
-            frozen.extend(enc.parameters())
-    return frozen
-
-
 def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
     """The frame as if its scan held only a random ``share`` of its points, after the LiDAR encoder
     saw all of them: ``(feats, clip_frame)`` with the per-point features, points, LiDAR truth and
@@ -360,15 +343,15 @@ def decode_subset(feats, clip_frame, share: float, rng: np.random.Generator):
 
 
 def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w: LossWeights,
-             recompute_encoders: bool = False, decode_points: float = 1.0) -> tuple[torch.Tensor, dict]:
+             decode_points: float = 1.0) -> tuple[torch.Tensor, dict]:
     """Track one clip with simulated prompts; returns the mean loss over decodes and log values.
-    ``recompute_encoders``: activation checkpointing of the encoders (``SAM4DLite.encode_frame``).
     ``decode_points``: the share of each scan's points decoded and supervised (``decode_subset``)."""
     cfg = model.config
     O, T = len(clip.obj_ids), len(clip.frames)
     banks = [MemoryBank(max_unprompted=cfg.max_unprompted, max_prompted=cfg.max_prompted) for _ in range(O)]
     second = int(rng.integers(1, T)) if (T > 1 and rng.random() < sim.second_prompt_prob) else -1
     total, logs, n = 0.0, {}, 0
+    track_logs, tracked = {}, 0
 
     def add(loss, parts):
         nonlocal total, n
@@ -386,7 +369,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
         return out, prompts
 
     for t, cf in enumerate(clip.frames):
-        feats = model.encode_frame(cf.input, recompute=recompute_encoders)
+        feats = model.encode_frame(cf.input)
         if w.depth and "img" in model.modalities:
             d = depth_loss(model, feats, cf.input)
             total = total + w.depth * d
@@ -415,7 +398,12 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
             entries = model.encode_memory(feats, out, is_prompted=True, masks=override or None)
         else:
             out = model.track_step(feats, [None] * O, memories)  # memory alone, as at inference
-            add(*step_loss(model, out, cf, feats, w))
+            loss, parts = step_loss(model, out, cf, feats, w)
+            add(loss, parts)
+            tracked += 1
+            for k in ("img_iou", "pts_iou"):  # the tracking figure of a training curve
+                if k in parts:
+                    track_logs["track_" + k] = track_logs.get("track_" + k, 0.0) + parts[k]
             if t == second:
                 out, prompts = correct(out, [None] * O, cf, feats, memories)
             if t == T - 1:  # the clip's last memory would never be read
@@ -428,6 +416,7 @@ def run_clip(model: SAM4DLite, clip, rng: np.random.Generator, sim: SimConfig, w
         for b, e in zip(banks, entries):
             b.add(e)
     logs = {k: v / (n if not k.startswith("depth") else T) for k, v in logs.items()}
+    logs.update({k: v / tracked for k, v in track_logs.items()})
     return total / n, logs
 
 
@@ -518,13 +507,10 @@ class TrainConfig:
     min_points: int = 20
     visible_pixels: int = 16  # present on a frame: one stride-4 cell of the 256 model image
     visible_points: int = 5
-    recompute_encoders: bool = False  # activation checkpointing of the encoders: less memory, more time
-    # The same for the decoder's per-pixel / per-point mask logits (MaskDecoder.recompute_heads).
+    # Activation checkpointing of the decoder's per-pixel / per-point mask logits (MaskDecoder.recompute_heads).
     recompute_heads: bool = True
     # The share of each scan's points decoded and supervised in a step (decode_subset): faster steps.
     decode_points: float = 1.0
-    # The encoders' weights held (frozen_encoders): a second stage's option, faster and lighter steps.
-    freeze_encoders: bool = False
     # Decay of an average of the weights kept beside them (WeightAverage), 0: none. With it the run
     # also writes OUT/ema.pt, a checkpoint of the averaged weights, which is what --export ships.
     ema: float = 0.0
@@ -567,10 +553,17 @@ _TINY = {"model": "tiny", "image_size": 64, "max_objects": 2, "lr": 3e-3, "pct_s
 RECIPES: dict[str, list[dict]] = {
     # The shipped checkpoint's. Stage 1: single frames with prompts (segmentation). Stage 2: clips
     # tracked from memory alone, the memory written from the true masks at first (teacher forcing).
-    "lite-v2": [
-        {"model": "lite", "steps": 500, "clip_len": 1, "curriculum": 0.0, "max_objects": 24, "lr": 3e-3,
-         "pct_start": 0.1, "decode_points": 0.5, "recompute_heads": False},
-        {"steps": 750, "clip_len": 6, "curriculum": 0.2, "max_objects": 8, "lr": 2e-3, "pct_start": 0.1, "seed": 1,
+    "lite-v3": [
+        {"model": "lite", "steps": 1500, "clip_len": 1, "curriculum": 0.0, "max_objects": 16, "lr": 3e-3,
+         "pct_start": 0.1, "decode_points": 0.5, "recompute_heads": False, "num_sequences": 48},
+        # The memory readout first: 3-frame clips prompted by the true mask on their first frame, so
+        # that every tracked frame reads a true mask from memory (and, teacher-forced, writes one).
+        {"steps": 300, "clip_len": 3, "curriculum": 0.0, "max_objects": 8, "lr": 1e-3, "pct_start": 0.1, "seed": 1,
+         "decode_points": 0.5, "recompute_heads": False, "sim.teacher_forcing": 1.0,
+         "sim.first_prompt_probs": (1.0, 0.0, 0.0), "num_sequences": 48},
+        # Then tracking as at inference: 4-frame clips, every kind of first prompt, memory written
+        # from the model's own masks in the last third of the stage.
+        {"steps": 400, "clip_len": 4, "curriculum": 0.0, "max_objects": 8, "lr": 5e-4, "pct_start": 0.1, "seed": 2,
          "decode_points": 0.5, "recompute_heads": False, "ema": 0.99, "sim.teacher_forcing": 1.0,
          "num_sequences": 48},
     ],
@@ -735,6 +728,10 @@ def prepare_sequences(data: str | None, cache: Path, tc: TrainConfig, labels: st
     return out
 
 
+LOG_COLUMNS = ["step", "lr", "loss", "img_mask", "img_iou", "pts_mask", "pts_iou", "track_img_iou", "track_pts_iou",
+               "depth", "sec_per_step"]
+
+
 def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labels: str = "truth",
           pseudo_dir: str | None = None, resume: bool = False, device: str = "cpu",
           model_config: SAM4DConfig | None = None, rerun: bool = True, progress: bool = True,
@@ -742,13 +739,11 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
           meta: dict | None = None) -> tuple[Path, SAM4DLite]:
     """Train one stage; returns the checkpoint path (``out_dir/last.pt``) and the trained model.
 
-    ``model_config``: the new model's config (default: ``MODEL_CONFIGS[tc.model]`` at
-    ``tc.image_size``). ``resume``: continue from ``out_dir/last.pt`` where there is one.
-    ``stop_after`` ends the run after that many steps without finishing the schedule, as an
-    interruption would (tests of ``resume`` use it). ``init``: start from the weights (and model
-    config) of a checkpoint, with a fresh optimizer and schedule: a second training stage or a
-    fine-tuning (Table 3). ``meta``: more keys for every checkpoint the run writes (``train_recipe``:
-    the recipe's name, its stage and its ``--set`` overrides)."""
+    ``model_config``: a new model's config (default ``MODEL_CONFIGS[tc.model]``). ``resume``: go on
+    from ``out_dir/last.pt`` where there is one. ``stop_after``: end after that many steps, as an
+    interruption would (the resume tests). ``init``: start from a checkpoint's weights and config
+    with a fresh optimizer and schedule (a second stage, a fine-tuning). ``meta``: more keys for
+    every checkpoint the run writes (the recipe's name, stage and ``--set`` overrides)."""
     import torch.distributed as dist
     from tqdm import tqdm
 
@@ -761,70 +756,27 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     ckpt_path = out_dir / "last.pt"
+    if rank == 0:
+        remove_partial_writes(out_dir)  # a write killed by SIGKILL left its temporary
     torch.manual_seed(tc.seed)
-    cfg = model_config or MODEL_CONFIGS[tc.model](image_size=tc.image_size)
-    state = None
-    if resume and ckpt_path.is_file():
-        state = load_checkpoint(ckpt_path)
-        cfg = config_from_dict(state["config"])
-    init_state = None
-    if init is not None and state is None:
-        init_state = load_checkpoint(init)
-        cfg = replace(config_from_dict(init_state["config"]), image_size=tc.image_size)
-    if state is None and tc.voxel_size:
-        cfg = replace(cfg, voxel_size=tc.voxel_size)
-    model = build_sam4d(cfg, variant=tc.variant).to(device)
-    model.mask_decoder.recompute_heads = tc.recompute_heads
-    if init_state is not None:
-        fresh = load_matching(model, init_state["model"])
-        if fresh and rank == 0:
-            print(f"--init {init}: {len(fresh)} tensors not in the checkpoint start fresh, or are adapted: "
-                  f"{', '.join(fresh[:6])}{' ...' if len(fresh) > 6 else ''}")
+    state = load_checkpoint(ckpt_path) if resume and ckpt_path.is_file() else None
+    model = _build_model(tc, state, init, model_config, rank).to(device)
     if world > 1:  # every rank starts from rank 0's weights
         for p in model.parameters():
             dist.broadcast(p.data, src=0)
-    if tc.freeze_encoders:
-        frozen = frozen_encoders(model)
-        if rank == 0:
-            print(f"freeze_encoders: {sum(p.numel() for p in frozen)} of {sum(p.numel() for p in model.parameters())} "
-                  "weights held" + ("" if init_state is not None or state is not None else
-                                    "; warning: without init they stay at their random initial values"))
     opt = torch.optim.AdamW(model.parameters(), lr=tc.lr, weight_decay=tc.weight_decay)
     sched = one_cycle(opt, tc)
     average = WeightAverage(model, tc.ema) if tc.ema else None
     start, train_seconds = 0, 0.0
     if state is not None:
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        if average is not None:
-            if "ema" not in state:
-                raise ValueError(f"resuming with ema {tc.ema}: {ckpt_path} was written without a weight average")
-            average.load_state_dict(state["ema"])
-        torch.set_rng_state(state["torch_rng"])
-        start = int(state["step"])
-        train_seconds = float(state.get("train_seconds", 0.0))
+        start, train_seconds = _restore(state, model, opt, sched, average, tc, ckpt_path)
     seqs = prepare_sequences(pseudo_dir if labels == "pseudo" else data, out_dir.parent / "data_cache", tc, labels)
     ds = ClipDataset(seqs, clip_len=tc.clip_len, max_objects=tc.max_objects, image_size=model.config.image_size,
                      labels=labels, seed=tc.seed, min_pixels=tc.min_pixels, min_points=tc.min_points,
                      visible_pixels=tc.visible_pixels, visible_points=tc.visible_points)
     csv_path = out_dir / "train_log.csv"
-    log_cols = ["step", "lr", "loss", "img_mask", "img_iou", "pts_mask", "pts_iou", "depth", "sec_per_step"]
-    if rank == 0 and (start == 0 or not csv_path.is_file()):
-        with open(csv_path, "w", newline="") as f:
-            csv.writer(f).writerow(log_cols)
-    elif rank == 0:  # a run killed after its last checkpoint logged steps that will be redone
-        rows = list(csv.reader(open(csv_path)))
-        kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= start]
-        tmp = csv_path.with_suffix(".csv.tmp")
-        with open(tmp, "w", newline="") as f:
-            csv.writer(f).writerows(kept)
-        os.replace(tmp, csv_path)
-    if rerun and rank == 0:
-        import rerun as rr
-
-        rr.init("sam4d_lite_train", spawn=False)
-        rr.save(str(out_dir / "train.rrd"))
+    if rank == 0:
+        _open_log(csv_path, start, out_dir / "train.rrd" if rerun else None)
     model.train()
     bar = tqdm(range(start, tc.steps), initial=start, total=tc.steps, desc="train", disable=not progress or rank != 0)
     t_last = time.perf_counter()
@@ -835,60 +787,130 @@ def train(tc: TrainConfig, out_dir: str | Path, *, data: str | None = None, labe
         clip = ds.sample(rng)
         clip.frames = clip.frames[: curriculum_length(step, tc)]
         sim = replace(tc.sim, teacher_forcing=teacher_forcing_at(step, tc)) if tc.sim.teacher_forcing else tc.sim
-        loss, logs = run_clip(model, clip, rng, sim, tc.weights, tc.recompute_encoders, tc.decode_points)
-        opt.zero_grad(set_to_none=True)  # an unused parameter is skipped, the same way after a resume
-        loss.backward()
-        if world > 1:
-            for p in model.parameters():
-                if not p.requires_grad:  # frozen: a zero gradient would still move it (AdamW's decay)
-                    continue
-                if p.grad is None:
-                    p.grad = torch.zeros_like(p)
-                dist.all_reduce(p.grad)
-                p.grad /= world
-        torch.nn.utils.clip_grad_norm_(model.parameters(), tc.grad_clip)
-        lr_used = sched.get_last_lr()[0]
-        opt.step()
-        sched.step()
-        if average is not None:
-            average.update(model)
+        loss, logs = run_clip(model, clip, rng, sim, tc.weights, tc.decode_points)
+        lr_used = _optimizer_step(loss, model, opt, sched, average, tc.grad_clip, world)
         now = time.perf_counter()
         dt, t_last = now - t_last, now
         train_seconds += dt
-        if rank == 0:
-            loss_v = float(loss.detach())
-            row = {"step": step + 1, "lr": lr_used, "loss": loss_v, "sec_per_step": dt, **logs}
-            bar.set_postfix(loss=f"{loss_v:.3f}", img=f"{logs.get('img_iou', 0):.2f}",
-                            pts=f"{logs.get('pts_iou', 0):.2f}", s_it=f"{dt:.2f}")
-            with open(csv_path, "a", newline="") as f:
-                csv.writer(f).writerow([row.get(c, "") for c in log_cols])
-            if rerun:
-                import rerun as rr
-
-                rr.set_time("step", sequence=step + 1)
-                for k, v in row.items():
-                    if k != "step":
-                        rr.log(f"train/{k}", rr.Scalars(float(v)))
-            if (step + 1) % tc.ckpt_every == 0 or step + 1 == tc.steps:
-                atomic_torch_save({
-                    "config": model.config.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
-                    "scheduler": sched.state_dict(), "step": step + 1, "torch_rng": torch.get_rng_state(),
-                    "train_config": asdict(tc), "train_seconds": train_seconds, "peak_rss_mb": peak_rss_mb(),
-                    "machine": machine_info(),  # the seconds are this CPU's: 2-core hosts differ up to ~2x
-                    **({"ema": average.state_dict()} if average is not None else {}), **(meta or {}),
-                }, ckpt_path)
+        if rank != 0:
+            continue
+        row = {"step": step + 1, "lr": lr_used, "loss": float(loss.detach()), "sec_per_step": dt, **logs}
+        _log_step(row, csv_path, bar, rerun)
+        if (step + 1) % tc.ckpt_every == 0 or step + 1 == tc.steps:
+            atomic_torch_save({
+                "config": model.config.to_dict(), "model": model.state_dict(), "optimizer": opt.state_dict(),
+                "scheduler": sched.state_dict(), "step": step + 1, "torch_rng": torch.get_rng_state(),
+                "train_config": asdict(tc), "train_seconds": train_seconds, "peak_rss_mb": peak_rss_mb(),
+                "machine": machine_info(), **({"ema": average.state_dict()} if average else {}), **(meta or {}),
+            }, ckpt_path)  # the seconds are this CPU's: 2-core hosts differ up to ~2x
     finished = stop_after is None or start + stop_after >= tc.steps  # at tc.steps (a resumed finished run too)
     if rank == 0 and average is not None and finished:
-        averaged = copy.deepcopy(model)
-        averaged.load_state_dict(average.weights(model))
-        last = load_checkpoint(ckpt_path)
-        atomic_torch_save({"config": last["config"], "model": averaged.state_dict(), "step": last["step"],
-                           "train_config": last["train_config"], "train_seconds": last["train_seconds"],
-                           "peak_rss_mb": last["peak_rss_mb"], "ema_decay": average.decay, **(meta or {})},
-                          out_dir / "ema.pt")
+        _write_average(model, average, ckpt_path, out_dir / "ema.pt", meta)
     if world > 1:
         dist.barrier()
     return ckpt_path, model
+
+
+def _optimizer_step(loss, model, opt, sched, average, grad_clip: float, world: int) -> float:
+    """Backward, (data parallel) every rank's gradients replaced by their mean, clipping, the
+    optimizer and schedule steps and the weight average; returns the learning rate used."""
+    import torch.distributed as dist
+
+    opt.zero_grad(set_to_none=True)  # an unused parameter is skipped, the same way after a resume
+    loss.backward()
+    if world > 1:
+        for p in model.parameters():
+            if p.grad is None:  # a missing gradient counts as zero
+                p.grad = torch.zeros_like(p)
+            dist.all_reduce(p.grad)
+            p.grad /= world
+    torch.nn.utils.clip_grad_norm_(model.parameters(), grad_clip)
+    lr_used = sched.get_last_lr()[0]
+    opt.step()
+    sched.step()
+    if average is not None:
+        average.update(model)
+    return lr_used
+
+
+def _build_model(tc: TrainConfig, state: dict | None, init, model_config: SAM4DConfig | None, rank: int) -> SAM4DLite:
+    """The stage's model: a resumed run's config, else ``--init``'s weights and config, else a new one."""
+    cfg = model_config or MODEL_CONFIGS[tc.model](image_size=tc.image_size)
+    init_state = None
+    if state is not None:
+        cfg = config_from_dict(state["config"])
+    elif init is not None:
+        init_state = load_checkpoint(init)
+        cfg = replace(config_from_dict(init_state["config"]), image_size=tc.image_size)
+    if state is None and tc.voxel_size:
+        cfg = replace(cfg, voxel_size=tc.voxel_size)
+    model = build_sam4d(cfg, variant=tc.variant)
+    model.mask_decoder.recompute_heads = tc.recompute_heads
+    if init_state is not None:
+        fresh = load_matching(model, init_state["model"])
+        if fresh and rank == 0:
+            print(f"--init {init}: {len(fresh)} tensors not in the checkpoint start fresh, or are adapted: "
+                  f"{', '.join(fresh[:6])}{' ...' if len(fresh) > 6 else ''}")
+    return model
+
+
+def _restore(state: dict, model, opt, sched, average, tc: TrainConfig, ckpt_path: Path) -> tuple[int, float]:
+    """Resume: weights, optimizer, schedule, weight average and RNG; returns (step, train seconds)."""
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    if average is not None:
+        if "ema" not in state:
+            raise ValueError(f"resuming with ema {tc.ema}: {ckpt_path} was written without a weight average")
+        average.load_state_dict(state["ema"])
+    torch.set_rng_state(state["torch_rng"])
+    return int(state["step"]), float(state.get("train_seconds", 0.0))
+
+
+def _open_log(csv_path: Path, start: int, recording: Path | None) -> None:
+    """A new log, or a resumed one cut to the checkpoint's step (a run killed after its last
+    checkpoint logged steps that will be redone); and the Rerun recording, if any."""
+    if recording is not None:
+        import rerun as rr
+
+        rr.init("sam4d_lite_train", spawn=False)
+        rr.save(str(recording))
+    if start == 0 or not csv_path.is_file():
+        with open(csv_path, "w", newline="") as f:
+            csv.writer(f).writerow(LOG_COLUMNS)
+        return
+    rows = list(csv.reader(open(csv_path)))
+    kept = [rows[0]] + [r for r in rows[1:] if r and int(r[0]) <= start]
+    tmp = csv_path.with_suffix(".csv.tmp")
+    with open(tmp, "w", newline="") as f:
+        csv.writer(f).writerows(kept)
+    os.replace(tmp, csv_path)
+
+
+def _log_step(row: dict, csv_path: Path, bar, rerun: bool) -> None:
+    """One step's values to the progress bar, the CSV log and (``rerun``) the Rerun recording."""
+    bar.set_postfix(loss=f"{row['loss']:.3f}", img=f"{row.get('img_iou', 0):.2f}", pts=f"{row.get('pts_iou', 0):.2f}",
+                    trk=f"{row.get('track_img_iou', 0):.2f}/{row.get('track_pts_iou', 0):.2f}",
+                    s_it=f"{row['sec_per_step']:.2f}")
+    with open(csv_path, "a", newline="") as f:
+        csv.writer(f).writerow([row.get(c, "") for c in LOG_COLUMNS])
+    if rerun:
+        import rerun as rr
+
+        rr.set_time("step", sequence=row["step"])
+        for k, v in row.items():
+            if k != "step":
+                rr.log(f"train/{k}", rr.Scalars(float(v)))
+
+
+def _write_average(model, average: WeightAverage, ckpt_path: Path, path: Path, meta: dict | None) -> None:
+    """``ema.pt``: a checkpoint of the averaged weights beside ``last.pt`` (what ``--export`` ships)."""
+    averaged = copy.deepcopy(model)
+    averaged.load_state_dict(average.weights(model))
+    last = load_checkpoint(ckpt_path)
+    atomic_torch_save({"config": last["config"], "model": averaged.state_dict(), "step": last["step"],
+                       "train_config": last["train_config"], "train_seconds": last["train_seconds"],
+                       "peak_rss_mb": last["peak_rss_mb"], "ema_decay": average.decay, **(meta or {})}, path)
 
 
 def stage_dirs(out: str | Path, stages: int) -> list[Path]:
@@ -1091,8 +1113,9 @@ def plot_curves(csv_path: str | Path, png_path: str | Path) -> None:
     fig, ax = plt.subplots(1, 2, figsize=(10, 3.5))
     ax[0].plot(step[: len(smooth(col("loss")))], smooth(col("loss")))
     ax[0].set(title="loss (moving mean)", xlabel="step", yscale="log")
-    for k in ("img_iou", "pts_iou"):
-        ax[1].plot(step[: len(smooth(col(k)))], smooth(col(k)), label=k)
+    for k in ("img_iou", "pts_iou", "track_img_iou", "track_pts_iou"):  # track_: frames decoded from memory
+        if k in rows[0] and np.isfinite(col(k)).any():
+            ax[1].plot(step[: len(smooth(col(k)))], smooth(col(k)), label=k, ls="--" if k.startswith("track") else "-")
     ax[1].set(title="training IoU (moving mean)", xlabel="step", ylim=(0, 1))
     ax[1].legend()
     stage = [r.get("stage") for r in rows]
@@ -1117,8 +1140,8 @@ def main(argv: list[str] | None = None) -> None:
           "\nstageN.<key> sets it in stage N only (sam4d_lite/train.py has them all)")
     p.add_argument("--out", required=True,
                    help="run folder: last.pt, train_log.csv, training.json (OUT/stageN/ for a recipe of several stages)")
-    p.add_argument("--recipe", default="lite-v2", choices=sorted(RECIPES),
-                   help="the stages to train (train.RECIPES; default: lite-v2, the shipped checkpoint's)")
+    p.add_argument("--recipe", default="lite-v3", choices=sorted(RECIPES),
+                   help="the stages to train (train.RECIPES; default: lite-v3, the shipped checkpoint's)")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="override a recipe value in every stage (steps=300, sim.teacher_forcing=0.5) or in one "
                         "(stage2.lr=1e-3); repeatable")
@@ -1136,6 +1159,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--no-rerun", action="store_true", help="no train.rrd recording")
     a = p.parse_args(argv)
 
+    from data_synth import load_sequence
+
+    from .utils import one_line_errors
+
     def fail(msg: str):  # one line, argparse's exit code
         p.exit(2, f"{p.prog}: error: {msg}\n")
 
@@ -1143,21 +1170,33 @@ def main(argv: list[str] | None = None) -> None:
     if labels not in ("truth", "pseudo") or (labels == "pseudo") != (len(a.labels) == 2) or len(a.labels) > 2:
         fail("--labels takes 'truth' or 'pseudo DIR'")
     sets = a.sets + ([f"variant={a.variant}"] if a.variant else [])
-    try:  # every RecipeError comes before the first step
+    pseudo_dir = a.labels[1] if labels == "pseudo" else None
+    # Bad input (a RecipeError, a folder, a sequence, a checkpoint) ends in one line, and every input
+    # is read before OUT is made: training reads frames lazily, a corrupt one would fail mid-run.
+    with one_line_errors(p.prog):
         configs = recipe_configs(a.recipe, sets)
+        if a.init:
+            load_checkpoint(a.init)
+        source, arg = (pseudo_dir, "--labels pseudo") if pseudo_dir else (a.data, "--data")
+        if source and not Path(source).is_dir():
+            fail(f"{arg}: {source}: no such folder (expected a sequence folder or a folder of them)")
+        clip_len = max(tc.clip_len for tc in configs)
+        for d in prepare_sequences(source, Path(a.out) / "data_cache", configs[0], labels) if source else []:
+            n = load_sequence(d).num_frames
+            if n < clip_len:
+                fail(f"{arg}: {d} has {n} frames, fewer than the recipe's clip_len={clip_len}")
+            if pseudo_dir and not (Path(d) / "masklets.json").is_file():
+                fail(f"--labels pseudo: {d} has no masklets.json (expected the data engine's output)")
         dirs = train_recipe(a.recipe, a.out, sets=sets, init=a.init, resume=a.resume, data=a.data, labels=labels,
-                            pseudo_dir=a.labels[1] if labels == "pseudo" else None, device=a.device,
-                            rerun=not a.no_rerun)
-    except RecipeError as e:
-        fail(str(e))
-    if _dist_info()[0] == 0:
-        print(f"checkpoint: {dirs[-1] / 'last.pt'}")
-        if configs[-1].ema:
-            print(f"averaged weights: {dirs[-1] / 'ema.pt'}")
-        if a.export:
-            shipped = export_checkpoint(dirs[-1], weights="ema.pt" if configs[-1].ema else "last.pt", earlier=dirs[:-1],
-                                        command="python -m sam4d_lite.train " + " ".join(argv))
-            print(f"shipped: {shipped}")
+                            pseudo_dir=pseudo_dir, device=a.device, rerun=not a.no_rerun)
+        if _dist_info()[0] == 0:
+            print(f"checkpoint: {dirs[-1] / 'last.pt'}")
+            if configs[-1].ema:
+                print(f"averaged weights: {dirs[-1] / 'ema.pt'}")
+            if a.export:
+                shipped = export_checkpoint(dirs[-1], weights="ema.pt" if configs[-1].ema else "last.pt",
+                                            earlier=dirs[:-1], command="python -m sam4d_lite.train " + " ".join(argv))
+                print(f"shipped: {shipped}")
 
 
 if __name__ == "__main__":

@@ -33,16 +33,15 @@ def test_decoder_diagnostics_by_definition(capsys):
 def test_train_step_forecasts_the_recipe_from_its_step_times(capsys):
     mod = _bench_module("train_step")
     res = mod.main(["--steps", "1", "--sequences", "1", "--decode-points", "0.5", "--no-recompute-heads",
-                    "--freeze-encoders", "--stage-steps", "300", "220"])
-    for name, steps in zip(mod.STAGES, (300, 220)):
+                    "--stage-steps", "300", "220", "100"])
+    for name, steps in zip(mod.STAGES, (300, 220, 100)):
         r = res[name]
         assert r["sec_per_step"] > 0 and r["recipe_steps"] == steps
-        assert r["freeze_encoders"] == (name == "stage2"), "only the second stage holds its encoders"
         # Both figures are rounded (seconds to 3 places, minutes to 1), so they agree within
         # half a unit of each rounding: 0.05 min plus 0.0005 s times the steps.
         slack = 0.05 + 0.0005 * steps / 60 + 1e-9
         assert abs(r["stage_minutes"] - r["sec_per_step"] * steps / 60) <= slack
-    assert abs(res["recipe_minutes"] - res["stage1"]["stage_minutes"] - res["stage2"]["stage_minutes"]) <= 0.01
+    assert abs(res["recipe_minutes"] - sum(res[f"stage{k}"]["stage_minutes"] for k in (1, 2, 3))) <= 0.015
     assert res["peak_rss_mb"] > 0 and '"recipe_minutes"' in capsys.readouterr().out
 
 
@@ -77,3 +76,12 @@ def test_fingerprint_hashes_each_stage_and_tells_rounding_from_results(capsys):
     assert res["data"]["images"]["count"] == 3 * 256 * 256 * 3  # three frames of the 256 px FRONT camera
     assert res["tracking"]["objects"] > 0 and 0 < res["tracking"]["mean_iou"] <= 1
     assert '"tracking"' in capsys.readouterr().out
+
+
+def test_long_sequence_reads_memory_at_its_marks(capsys):
+    """The 1,000-frame memory bench, at 12 frames looped from 3 (the shipped checkpoint)."""
+    mod = _bench_module("long_sequence")
+    res = mod.main(["--frames", "12", "--base-frames", "3"])
+    assert [r["frame"] for r in res["marks"]] == [12]
+    assert res["marks"][0]["rss_mb"] > 0 and res["marks"][0]["peak_rss_mb"] >= res["marks"][0]["rss_mb"]
+    assert '"peak_growth"' in capsys.readouterr().out

@@ -46,7 +46,7 @@ def test_protocols_write_the_fixed_json(setup, protocol, extra, capsys):
     root, _ = setup
     out = root / f"{protocol}.json"
     E.main(["--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"), "--protocol", protocol,
-            "--max-objects", "2", "--json", str(out), "--quiet", *extra])
+            "--max-objects", "2", "--json", str(out), *extra])
     res = json.loads(out.read_text())
     assert res["rows"] and all(KEYS <= set(r) for r in res["rows"])
     assert res["lidar_scope"] == "sensor" and res["extras"] == [] and res["num_objects"] >= 1
@@ -111,8 +111,8 @@ def test_all_writes_every_table_and_the_findings(setup, tmp_path, monkeypatch):
         ckpts[name] = tmp_path / f"{name}.pt"
         save_model(ckpts[name], SAM4DLite(tiny_config(**kw)))
     monkeypatch.setattr(E, "VARIANT_CHECKPOINTS", ckpts)
-    args = ["--all", "--data", str(root / "data"), "--data-nuscenes", str(root / "data"), "--checkpoint",
-            str(root / "tiny.pt"), "--max-objects", "2", "--results-dir", str(tmp_path / "docs"), "--quiet"]
+    args = ["--all", str(tmp_path / "docs"), "--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"),
+            "--max-objects", "2", "--frames", "2", "--max-sequences", "1"]  # Table 3 generates 1 sequence of 2 frames
     assert E.main(args) == 0
     md = (tmp_path / "docs" / "RESULTS.md").read_text()
     for table in ("Table 1", "Table 2", "Table 3", "Table 4", "Table 5", "Table 6", "Fig. 6", "Beyond the paper"):
@@ -169,7 +169,7 @@ def test_the_cli_hands_its_extras_on(setup, monkeypatch):
     build = E.build_predictor
     monkeypatch.setattr(E, "build_predictor", lambda *a, **k: made.append(build(*a, **k)) or made[-1])
     common = ["--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"), "--protocol", "semi",
-              "--prompts", "mask", "--max-objects", "1", "--quiet"]
+              "--prompts", "mask", "--max-objects", "1"]
     E.main([*common, "--extras", "guided_upsampling,lift_clicks"])
     E.main(common)
     assert made[0].extras == Extras(guided_upsampling=True, lift_clicks=True)
@@ -188,13 +188,13 @@ def test_the_json_records_the_predictor_and_the_checkpoint(setup, tmp_path):
     root, _ = setup
     out = tmp_path / "semi.json"
     E.main(["--data", str(root / "data"), "--checkpoint", str(root / "tiny.pt"), "--protocol", "semi",
-            "--prompts", "mask", "--max-objects", "1", "--extras", "memory_non_overlap", "--lidar-scope", "model",
-            "--json", str(out), "--quiet"])
+            "--prompts", "mask", "--max-objects", "1", "--extras", "memory_non_overlap",
+            "--json", str(out)])
     res = json.loads(out.read_text())
     assert res["extras"] == ["memory_non_overlap"]
     assert res["predictor"]["non_overlap"] is True and res["predictor"]["extras"]["memory_non_overlap"] is True
     assert res["checkpoint_sha256"] == hashlib.sha256((root / "tiny.pt").read_bytes()).hexdigest()
-    assert res["lidar_scope"] == "model" and res["num_sequences"] == 1 and res["num_objects"] == 1
+    assert res["lidar_scope"] == "sensor" and res["num_sequences"] == 1 and res["num_objects"] == 1
     assert {r["variant"] for r in res["rows"]} == {"sam4d"} and all(KEYS <= set(r) for r in res["rows"])
 
 
@@ -204,3 +204,20 @@ def test_the_shipped_checkpoint_is_hashed_when_none_is_given():
     if not DEFAULT_CHECKPOINT.is_file():
         pytest.skip("no shipped checkpoint in this checkout")
     assert E.checkpoint_sha256(None) == hashlib.sha256(DEFAULT_CHECKPOINT.read_bytes()).hexdigest()
+
+
+def test_data_takes_a_folder_or_a_split_name(tmp_path, monkeypatch):
+    """--data NAME generates the split NAME (its first seeds); a folder of that name, where one
+    exists, is read instead; anything else is a one-line error naming the splits."""
+    from data_synth.splits import get_split
+
+    gen = E.load_sequences("dev", frames=1, max_sequences=1, progress=False)
+    want = generate_sequence(SceneConfig.from_preset(get_split("dev").preset, seed=get_split("dev").seeds[0], num_frames=1))
+    assert len(gen) == 1 and gen[0].num_frames == 1
+    np.testing.assert_array_equal(gen[0].frames[0].points, want.frames[0].points)
+    save_sequence(generate_sequence(SceneConfig(seed=5, num_frames=1, image_width=32, image_height=24)), tmp_path / "dev")
+    monkeypatch.chdir(tmp_path)
+    got = E.load_sequences("dev", frames=1, max_sequences=None, progress=False)
+    assert len(got) == 1 and got[0].cameras["FRONT"].width == 32, "an existing folder wins over the split's name"
+    with pytest.raises(ValueError, match="no such folder, and not a split .*test"):
+        E.load_sequences(str(tmp_path / "nowhere"), frames=1, max_sequences=None)

@@ -396,7 +396,10 @@ def test_one_layer_matches_eq_6_7_9_written_out():
                                                v_in=kv)
         for m in MODS:  # Eq. 9 by hand, then the FFN and the final norm
             blk = layer[m]
-            f3 = f2[m] + _attention_by_hand(blk.mem_attn, blk.norm_mem(f2[m]), mem[m].feats[0], q_pos=pos[m][0],
-                                            k_pos=mem[m].pos[0], mask=mem[m].key_padding_mask[0])
+            g, H = blk.pos_gain, blk.mem_attn.num_heads  # both positions: the same gain, channel c to head c % H
+            il = [c for h in range(H) for c in range(h, D, H)]
+            f3 = f2[m] + _attention_by_hand(blk.mem_attn, blk.norm_mem(f2[m]), mem[m].feats[0],
+                                            q_pos=g * pos[m][0][:, il], k_pos=g * mem[m].pos[0][:, il],
+                                            mask=mem[m].key_padding_mask[0])
             f4 = f3 + blk.ffn(blk.norm_ffn(f3))
             torch.testing.assert_close(got[m][0], mcma.final_norm[m](f4), atol=1e-9, rtol=1e-9)

@@ -133,38 +133,6 @@ def test_a_given_image_mask_becomes_cells_by_their_covered_fraction():
     np.testing.assert_array_equal(mask_to_logits("pts", torch.tensor([1.0, 0.0]), frame).numpy(), [10.0, -10.0])
 
 
-def test_field_priors_match_their_written_definition():
-    """MaskDecoder.field_priors never forms the unit embeddings; against the formula written out
-    (gains on the fields + gained cosine similarity to the weighted mean unit embedding), values
-    and gradients, with an object that has no positive field (its prototype term is 0)."""
-    from sam4d_lite.modeling.mask_decoder import MaskDecoder
-
-    torch.manual_seed(0)
-    dec = MaskDecoder(d_model=32, modalities=("pts",))
-    emb = torch.randn(3, 500, 4, dtype=torch.float64, requires_grad=True)
-    fields = torch.rand(3, 500, 4, dtype=torch.float64)
-    fields[1] = 0.0
-    dec = dec.double()
-
-    def written(emb):
-        prior = fields @ dec.field_gain["pts"]
-        w = fields[..., 0] + 0.5 * fields[..., 2] + fields[..., 3]
-        centred = emb - emb.mean(1, keepdim=True)
-        unit = centred / centred.norm(dim=-1, keepdim=True)
-        proto = (w[..., None] * unit).sum(1) / w.sum(1, keepdim=True).clamp(min=1e-6)
-        proto = proto / proto.norm(dim=-1, keepdim=True).clamp(min=1e-6)  # 0 when no field is positive
-        cos = (unit * proto[:, None]).sum(-1)
-        return prior + dec.proto_gain["pts"] * cos * (w.sum(1) > 1e-3)[:, None]
-
-    got, want = dec.field_priors("pts", emb, fields), written(emb)
-    torch.testing.assert_close(got, want)
-    torch.testing.assert_close(got[1], fields[1] @ dec.field_gain["pts"])
-    weights = torch.rand(3, 500, dtype=torch.float64)
-    g1, = torch.autograd.grad((got * weights).sum(), emb)
-    g2, = torch.autograd.grad((want * weights).sum(), emb)
-    torch.testing.assert_close(g1, g2)
-
-
 def test_recomputed_mask_heads_give_the_same_gradients(seq):
     """``MaskDecoder.recompute_heads`` (training's activation checkpointing of the mask logits)
     changes what is kept for the backward pass, not the result: same logits, same gradients."""
@@ -185,5 +153,3 @@ def test_recomputed_mask_heads_give_the_same_gradients(seq):
         # float32 sums taken in another order (the recomputed pass): the encoder's first weights,
         # ten layers down, differ in the 4th digit
         torch.testing.assert_close(grads[1][k], grads[0][k], rtol=1e-3, atol=1e-4, msg=lambda s, k=k: f"{k}: {s}")
-
-

@@ -11,7 +11,7 @@ from sam4d_lite.extras import Extras, lift_clicks
 from sam4d_lite.modeling.geometry import project
 from sam4d_lite.modeling.memory import MemoryBank
 from sam4d_lite.modeling.frame import FrameInput
-from sam4d_lite.modeling.model import SAM4DLite
+from sam4d_lite.modeling.model import SAM4DLite, mask_to_logits
 from sam4d_lite.predictor import SAM4DPredictor, non_overlapping
 from sam4d_lite.modeling.prompts import ModalityPrompt, ObjectPrompt
 from sam4d_lite.train import tiny_config
@@ -269,7 +269,8 @@ def test_memory_changes_what_a_tracked_frame_decodes(seq):
             mask = torch.as_tensor(fr.point_instance == oid).float()
             p = ObjectPrompt({"pts": ModalityPrompt(mask=mask)})
             out = model.track_step(f0, [p], [[]])
-            outs.append(model.encode_memory(f0, out, is_prompted=True)[0])
+            given = {"pts": mask_to_logits("pts", mask, f0)[None]}  # a mask prompt is stored as given (SAM2)
+            outs.append(model.encode_memory(f0, out, is_prompted=True, masks=given)[0])
         a = model.track_step(f1, [None], [[outs[0]]]).masks["pts"]
         b = model.track_step(f1, [None], [[outs[1]]]).masks["pts"]
         empty = model.track_step(f1, [None], [[]]).masks["pts"]
@@ -353,8 +354,9 @@ def test_returned_masks_share_no_point_and_memory_non_overlap_constrains_what_is
                      "off": dict(non_overlap=False)}.items():
         torch.manual_seed(0)
         model = SAM4DLite(tiny_config())
-        with torch.no_grad():
+        with torch.no_grad():  # and its object scores, so that every object is present in the LiDAR
             model.mask_decoder.mask_bias["pts"].fill_(5.0)
+            model.mask_decoder.score_head["pts"].layers[-1].bias.fill_(5.0)
         pred = SAM4DPredictor(model, **kw)
         state = pred.init_state(seq)
         inst = seq.frames[0].instance_maps["FRONT"]

@@ -6,8 +6,8 @@ its new figures in the README.
 
 Two sequences are not the README's eight: their figures scatter around the README's by a few
 points (the guard prints its own, with ``-s``), and ``MARGIN`` holds that scatter and not a real
-loss. The semi-supervised rows are 0 while the shipped model does not track from memory: there
-the guard fails a retrained model that tracks and is shipped without its new figures.
+loss. Rows at 0 (the one-click rows of a model that does not segment from a click) still guard:
+a retrained model that does better fails there until the README has its figures.
 """
 
 import re
@@ -48,7 +48,7 @@ def test_the_readme_table_has_every_guarded_row():
 
 @pytest.fixture(scope="module")
 def guard_rows():
-    seqs = load_sequences(None, "test", frames=20, max_sequences=2, progress=False)
+    seqs = load_sequences("test", frames=20, max_sequences=2, progress=False)
     seqs = [(s, select_objects(s, CAMERA, MIN_PIXELS, MIN_POINTS)) for s in seqs]  # every object, as the README
     pred = SAM4DPredictor.from_checkpoint()
     out = {("semi", "mask", "img"): run_semi(pred, seqs, CAMERA, ("mask",), progress=False)[0]}

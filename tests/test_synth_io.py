@@ -152,8 +152,12 @@ def test_interrupted_write_leaves_no_partial_frame(seq, tmp_path, monkeypatch):
     with pytest.raises(KeyboardInterrupt):
         ds.save_sequence(changed, folder)
     after = files_bytes(folder)
-    assert set(after) == set(before)  # no temp files left, no new names
+    # no temp files left, no new names; meta.json went first, so the half-rewritten folder is no
+    # sequence (never a mix of two sequences that a reader would take for one)
+    assert set(after) == set(before) - {"meta.json"}
     assert after["frame_0001.npz"] == before["frame_0001.npz"]  # the old frame is intact
+    with pytest.raises(ValueError, match="no meta.json"):
+        ds.load_sequence(folder)
     for name in after:  # every file under a final name is complete
         if name.endswith(".npz"):
             zipfile.ZipFile(folder / name).testzip()

@@ -206,21 +206,22 @@ def test_tracked_frames_are_decoded_from_memory_alone_and_teacher_forcing_writes
 def test_every_recipe_builds_and_overrides_reach_their_stages():
     for name in T.RECIPES:
         assert all(isinstance(tc, T.TrainConfig) for tc in T.recipe_configs(name))
-    s1, s2 = T.recipe_configs("lite-v2")  # the shipped checkpoint's recipe
+    s1, s2, s3 = T.recipe_configs("lite-v3")  # the shipped checkpoint's recipe
     assert (s1.model, s1.steps, s1.clip_len, s1.curriculum, s1.max_objects, s1.lr, s1.pct_start, s1.decode_points,
-            s1.recompute_heads, s1.ema) == ("lite", 500, 1, 0.0, 24, 3e-3, 0.1, 0.5, False, 0.0)
-    assert (s2.steps, s2.clip_len, s2.curriculum, s2.max_objects, s2.lr, s2.pct_start, s2.seed, s2.decode_points,
-            s2.recompute_heads, s2.ema, s2.sim.teacher_forcing, s2.num_sequences) == \
-        (750, 6, 0.2, 8, 2e-3, 0.1, 1, 0.5, False, 0.99, 1.0, 48)
-    a, b = T.recipe_configs("lite-v2", ["seed=7", "stage2.sim.teacher_forcing=0.5", "stage1.recompute_heads=true",
-                                        "sim.first_prompt_probs=1,0,0", "weights.depth=0"])
+            s1.recompute_heads, s1.ema, s1.num_sequences) == ("lite", 1500, 1, 0.0, 16, 3e-3, 0.1, 0.5, False, 0.0, 48)
+    assert (s2.steps, s2.clip_len, s2.curriculum, s2.lr, s2.seed, s2.sim.teacher_forcing, s2.sim.first_prompt_probs,
+            s2.ema) == (300, 3, 0.0, 1e-3, 1, 1.0, (1.0, 0.0, 0.0), 0.0)
+    assert (s3.steps, s3.clip_len, s3.curriculum, s3.max_objects, s3.lr, s3.seed, s3.ema, s3.sim.teacher_forcing,
+            s3.sim.first_prompt_probs) == (400, 4, 0.0, 8, 5e-4, 2, 0.99, 1.0, (0.5, 0.25, 0.25))
+    a, b, _ = T.recipe_configs("lite-v3", ["seed=7", "stage2.sim.teacher_forcing=0.5", "stage1.recompute_heads=true",
+                                           "sim.first_prompt_probs=1,0,0", "weights.depth=0"])
     assert (a.seed, b.seed) == (7, 7) and (a.sim.teacher_forcing, b.sim.teacher_forcing) == (0.0, 0.5)
     assert (a.recompute_heads, b.recompute_heads) == (True, False)
     assert a.sim.first_prompt_probs == b.sim.first_prompt_probs == (1.0, 0.0, 0.0) and b.weights.depth == 0.0
 
 
 @pytest.mark.parametrize("item, named", [("stepz=3", "unknown key 'stepz'"), ("steps=many", "steps takes an integer"),
-                                         ("recompute_heads=maybe", "true or false"), ("stage3.lr=1e-3", "stage3"),
+                                         ("recompute_heads=maybe", "true or false"), ("stage4.lr=1e-3", "stage4"),
                                          ("sim.teacher_forcing=2", "TrainConfig.sim.teacher_forcing must be")])
 def test_a_bad_set_is_a_one_line_error(tmp_path, capsys, item, named):
     with pytest.raises(SystemExit) as e:
@@ -301,10 +302,10 @@ def _free_port():
         return s.getsockname()[1]
 
 
-def _ddp_worker(rank, world, port, seq_dir, out, freeze=False):
+def _ddp_worker(rank, world, port, seq_dir, out):
     os.environ.update(RANK=str(rank), WORLD_SIZE=str(world), MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
     torch.set_num_threads(1)
-    _, model = T.train(tiny_train_config(steps=2, freeze_encoders=freeze), Path(out), data=str(seq_dir),
+    _, model = T.train(tiny_train_config(steps=2), Path(out), data=str(seq_dir),
                        model_config=T.tiny_config(image_size=64), rerun=False, progress=False)
     torch.save(model.state_dict(), Path(out) / f"rank{rank}.pt")
     import torch.distributed as dist
@@ -312,26 +313,20 @@ def _ddp_worker(rank, world, port, seq_dir, out, freeze=False):
     dist.destroy_process_group()
 
 
-@pytest.mark.parametrize("freeze", [False, True], ids=["all", "frozen-encoders"])
-def test_ddp_two_gloo_ranks_hold_the_same_weights(seq_dir, tmp_path, freeze):
-    """Both ranks end equal; with freeze_encoders the encoders end exactly as they were built,
-    though every rank's gradients are averaged (a zero gradient would move them by weight decay)."""
+def test_ddp_two_gloo_ranks_hold_the_same_weights(seq_dir, tmp_path):
+    """Both ranks end equal, and trained (moved from the weights they were built with)."""
     import torch.multiprocessing as mp
 
-    mp.start_processes(_ddp_worker, args=(2, _free_port(), str(seq_dir), str(tmp_path), freeze), nprocs=2,
+    mp.start_processes(_ddp_worker, args=(2, _free_port(), str(seq_dir), str(tmp_path)), nprocs=2,
                        start_method="spawn")
     a = torch.load(tmp_path / "rank0.pt")
     b = torch.load(tmp_path / "rank1.pt")
-    torch.manual_seed(tiny_train_config().seed)  # train() builds its model right after seeding so
+    torch.manual_seed(tiny_train_config().seed)  # train() builds its model right after seeding
     init = SAM4DLite(T.tiny_config(image_size=64)).state_dict()
     moved = False
     for k in a:
         torch.testing.assert_close(a[k], b[k], msg=f"{k} differs between ranks")
-        encoder = k.startswith(("image_encoder.", "lidar_encoder."))
-        if freeze and encoder:
-            assert torch.equal(a[k], init[k]), f"{k} moved though frozen"
-        else:
-            moved |= not torch.allclose(a[k], init[k])
+        moved |= not torch.allclose(a[k], init[k])
     assert moved, "the weights were trained"
 
 
@@ -353,13 +348,6 @@ def test_half_checkpoint_and_variant_init_from_the_full_model(tmp_path):
     assert not any("lidar" in k for k in cam.state_dict())
     shared = [k for k in cam.state_dict() if k.startswith("image_encoder.")]
     assert shared and all(torch.equal(cam.state_dict()[k], full.state_dict()[k]) for k in shared)
-    # a tensor grown along its last dim (a new prompt-field channel) keeps the old values
-    old = {k: v[..., :-1].clone() if k.endswith("field_gain.img") else v for k, v in full.state_dict().items()}
-    again = SAM4DLite(T.tiny_config())
-    fresh = load_matching(again, old)
-    assert fresh == ["mask_decoder.field_gain.img (partly)"]
-    g = again.state_dict()["mask_decoder.field_gain.img"]
-    assert torch.equal(g[:-1], old["mask_decoder.field_gain.img"]) and g[-1] == 6.0
 
 
 def test_init_at_another_image_side_resizes_the_position_embedding():
@@ -432,61 +420,6 @@ def test_first_prompt_stays_in_the_modalities_of_its_category():
         for i in range(40):
             seen |= set(T.first_prompt(cf, 0, np.random.default_rng(i), sim, ("img", "pts"), 8, cat).by_modality)
         assert seen == allowed, cat
-
-
-def test_recomputed_encoders_give_the_same_loss_and_gradients(seq_dir):
-    torch.manual_seed(0)
-    model = SAM4DLite(T.tiny_config(image_size=64))
-    clip = ClipDataset([seq_dir], clip_len=2, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
-    grads = []
-    for recompute in (False, True):
-        model.zero_grad()
-        loss, _ = T.run_clip(model, clip, np.random.default_rng(1), T.SimConfig(), T.LossWeights(),
-                             recompute_encoders=recompute)
-        loss.backward()
-        grads.append((float(loss.detach()), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
-    (l0, g0), (l1, g1) = grads
-    assert l0 == pytest.approx(l1, rel=1e-5)
-    assert g0.keys() == g1.keys() and any(n.startswith(("image_encoder", "lidar_encoder")) for n in g0)
-    for n in g0:
-        torch.testing.assert_close(g1[n], g0[n], atol=1e-5, rtol=1e-4, msg=n)
-
-
-def test_frozen_encoders_get_no_gradient_and_leave_the_others_unchanged(seq_dir):
-    """Freezing cuts the encoders out of the backward pass, and only them: every other weight
-    gets the gradient it gets with nothing frozen."""
-    torch.manual_seed(0)
-    model = SAM4DLite(T.tiny_config(image_size=64))
-    clip = ClipDataset([seq_dir], clip_len=2, max_objects=2, image_size=64, augment=False).sample(np.random.default_rng(0))
-    grads = []
-    for freeze in (False, True):
-        if freeze:
-            frozen = T.frozen_encoders(model)
-        model.zero_grad(set_to_none=True)
-        loss, _ = T.run_clip(model, clip, np.random.default_rng(1), T.SimConfig(), T.LossWeights())
-        loss.backward()
-        grads.append((float(loss.detach()), {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}))
-    (l0, g0), (l1, g1) = grads
-    enc = {n for n, _ in model.named_parameters() if n.startswith(("image_encoder.", "lidar_encoder."))}
-    assert len(frozen) == len(enc) > 0
-    assert l0 == pytest.approx(l1, rel=1e-6)
-    assert enc <= set(g0) and not enc & set(g1), "the encoders had gradients before freezing and have none after"
-    assert set(g1) == set(g0) - enc and g1
-    for n in g1:
-        torch.testing.assert_close(g1[n], g0[n], atol=1e-6, rtol=1e-5, msg=n)
-
-
-def test_a_stage_with_frozen_encoders_keeps_their_weights(seq_dir, tmp_path):
-    """The tiny recipe with --set stage2.freeze_encoders=true: stage 2's encoders end as stage 1
-    left them (AdamW's weight decay included), the rest of the model trains."""
-    from sam4d_lite.checkpoint import load_checkpoint
-
-    T.main(["--recipe", "tiny", "--out", str(tmp_path / "r"), "--data", str(seq_dir), "--no-rerun",
-            "--set", "stage2.freeze_encoders=true"])
-    a, b = (load_checkpoint(tmp_path / "r" / s / "last.pt") for s in ("stage1", "stage2"))
-    assert b["train_config"]["freeze_encoders"] is True and a["train_config"]["freeze_encoders"] is False
-    moved = {k for k in a["model"] if not torch.equal(a["model"][k], b["model"][k])}
-    assert moved and not any(k.startswith(("image_encoder.", "lidar_encoder.")) for k in moved), sorted(moved)[:5]
 
 
 def test_decode_subset_cuts_every_per_point_tensor_to_the_same_points(seq_dir):

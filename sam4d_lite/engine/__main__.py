@@ -13,18 +13,41 @@ import json
 import sys
 from pathlib import Path
 
+from ..utils import one_line_errors
 from .fusion import FusionConfig
 from .masklets import ModelVFM, NoisyOracle, OracleErrors
 from .pipeline import EngineConfig, evaluate_engine, run_engine, write_output
 
 
 def _folders(data: Path) -> list[Path]:
+    """``--data``: the sequence folder itself, or the sequence folders inside it."""
     if (data / "meta.json").is_file():
         return [data]
+    if not data.exists():
+        raise ValueError(f"--data: {data}: no such folder (expected a sequence folder or a folder of them)")
     subs = sorted(p for p in data.iterdir() if (p / "meta.json").is_file()) if data.is_dir() else []
     if not subs:
-        raise SystemExit(f"--data: {data} is neither a sequence folder nor a folder of them")
+        raise ValueError(f"--data: {data} is neither a sequence folder nor a folder of them (no meta.json)")
     return subs
+
+
+def _check_inputs(folders: list[Path], cfg: EngineConfig, out: Path, predictor, checkpoint: str) -> dict:
+    """Every input read and checked before the first output is written: each sequence whole (its
+    ``meta.json`` and frames), the cameras asked for, the model's modalities and the output path.
+    Returns ``{folder: sequence}`` for a single folder (read once), else an empty dict."""
+    from data_synth import load_sequence
+
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out: {out} is a file, expected a folder (or a path to create one)")
+    if predictor is not None and "img" not in predictor.modalities:
+        raise ValueError(f"--checkpoint {checkpoint}: a model of modalities {list(predictor.modalities)}; "
+                         "--vfm model needs one with the camera ('img')")
+    for folder in folders:
+        seq = load_sequence(folder)
+        missing = [c for c in cfg.cameras or () if c not in seq.cameras]
+        if missing:
+            raise ValueError(f"--cameras: {missing} not in {folder} (it has {list(seq.cameras)})")
+    return {folders[0]: seq} if len(folders) == 1 else {}
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -43,27 +66,34 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-report", action="store_true", help="do not score against the truth")
     a = ap.parse_args(argv)
+    with one_line_errors(ap.prog):
+        _run(a)
+
+
+def _run(a: argparse.Namespace) -> None:
+    """Label every sequence of ``--data`` into ``--out`` and print the report's headline numbers."""
     import torch
 
     from data_synth import load_sequence
 
     torch.set_num_threads(max(1, torch.get_num_threads()))
-    try:
-        cfg = EngineConfig(cameras=tuple(a.cameras.split(",")) if a.cameras else None,
-                           keyframe_interval=a.keyframe_interval, voxel_size=a.voxel_size,
-                           errors=OracleErrors().scaled(a.error_scale), seed=a.seed,
-                           fusion=FusionConfig(min_vote_rate=a.min_vote_rate, merge_threshold=a.merge_threshold))
-    except ValueError as e:
-        raise SystemExit(f"error: {e}") from e
+    cfg = EngineConfig(cameras=tuple(a.cameras.split(",")) if a.cameras else None,
+                       keyframe_interval=a.keyframe_interval, voxel_size=a.voxel_size,
+                       errors=OracleErrors().scaled(a.error_scale), seed=a.seed,
+                       fusion=FusionConfig(min_vote_rate=a.min_vote_rate, merge_threshold=a.merge_threshold))
     folders = _folders(Path(a.data))
-    for folder in folders:
-        seq = load_sequence(folder)
-        vfm = None
-        if a.vfm == "model":
-            from ..predictor import SAM4DPredictor
+    predictor = None
+    if a.vfm == "model":
+        from ..predictor import SAM4DPredictor
 
+        predictor = SAM4DPredictor.from_checkpoint(a.checkpoint)
+    loaded = _check_inputs(folders, cfg, Path(a.out), predictor, a.checkpoint or "(the shipped one)")
+    for folder in folders:
+        seq = loaded.pop(folder, None) or load_sequence(folder)
+        vfm = None
+        if predictor is not None:
             oracle = NoisyOracle(seq, errors=cfg.errors, min_pixels=cfg.min_pixels, seed=cfg.seed)
-            vfm = ModelVFM(SAM4DPredictor.from_checkpoint(a.checkpoint), seq, detector=oracle)
+            vfm = ModelVFM(predictor, seq, detector=oracle)
         result = run_engine(seq, config=cfg, vfm=vfm, progress=True)
         report = None if a.no_report else evaluate_engine(seq, result)
         out = Path(a.out) if len(folders) == 1 else Path(a.out) / folder.name

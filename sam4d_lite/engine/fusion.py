@@ -35,12 +35,65 @@ import itertools
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy.sparse import csr_matrix
+from scipy.sparse import coo_matrix, csr_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
 
-from ..modeling.geometry import dbscan, project
+from ..modeling.geometry import project
 
 __all__ = ["FusedMasklet", "FusionConfig", "FusionResult", "dbscan", "fuse_masklets", "project_masklets",
            "select_main_cluster", "vote_rate"]
+
+
+
+def dbscan(points: np.ndarray, *, eps: float, min_samples: int, weights: np.ndarray | None = None) -> np.ndarray:
+    """DBSCAN (Ester et al., 1996): (n,) cluster labels, -1 for noise.
+
+    A point is a core point when the weight of its ``eps``-neighbourhood (itself included) is at
+    least ``min_samples``; clusters are the connected components of core points, and a border
+    point joins the cluster of its lowest-index core neighbour. Clusters are numbered in order of
+    their lowest-index point, so the labels are deterministic.
+
+    Arguments:
+      points: (n, d) positions.
+      eps: neighbourhood radius.
+      min_samples: neighbourhood weight of a core point.
+      weights: (n,) weight of each point (a BEV cell standing for several voxels); default 1.
+    """
+    X = np.asarray(points, np.float64)
+    n = len(X)
+    if not eps > 0:
+        raise ValueError(f"eps must be > 0, got {eps!r}")
+    if min_samples < 1:
+        raise ValueError(f"min_samples must be >= 1, got {min_samples!r}")
+    if n == 0:
+        return np.zeros(0, np.int64)
+    w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
+    pairs = cKDTree(X).query_pairs(eps, output_type="ndarray")
+    i, j = (pairs[:, 0], pairs[:, 1]) if len(pairs) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    density = w + np.bincount(i, weights=w[j], minlength=n) + np.bincount(j, weights=w[i], minlength=n)
+    core = density >= min_samples
+    cc = core[i] & core[j]
+    graph = coo_matrix((np.ones(int(cc.sum())), (i[cc], j[cc])), shape=(n, n))
+    _, comp = connected_components(graph, directed=False)
+    labels = np.where(core, comp, -1)
+    # border points: the lowest-index core neighbour
+    ii, jj = np.concatenate([i, j]), np.concatenate([j, i])
+    b = ~core[ii] & core[jj]
+    if b.any():
+        order = np.lexsort((jj[b], ii[b]))
+        bi, bj = ii[b][order], jj[b][order]
+        first = np.unique(bi, return_index=True)[1]
+        labels[bi[first]] = labels[bj[first]]
+    # renumber by lowest-index member
+    out = np.full(n, -1, np.int64)
+    member = labels >= 0
+    if member.any():
+        comps, first = np.unique(labels[member], return_index=True)
+        rank = np.empty(len(comps), np.int64)
+        rank[np.argsort(first)] = np.arange(len(comps))
+        out[member] = rank[np.searchsorted(comps, labels[member])]
+    return out
 
 
 def vote_rate(voxel_ids: np.ndarray, in_mask: np.ndarray, num_voxels: int) -> np.ndarray:
@@ -182,30 +235,15 @@ class _UnionFind:
             self.p[max(a, b)] = min(a, b)
 
 
-def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: FusionConfig | None = None,
-                  progress: bool = False) -> FusionResult:
-    """Steps 3.1-3.5 of the module docstring.
+def _observations(videos: dict, tables: dict, V: int) -> tuple[dict, dict]:
+    """Step 3.1 of Sec. 5.1 (masks to voxels): per camera, every observation of a visible voxel as
+    (voxel, video masklet id at its pixel, frame), and per voxel how often that camera observed it.
 
-    Arguments:
-      sequence: the sequence (its LiDAR points and boxes give the point labels).
-      recon: its ``Reconstruction4D`` (step 2).
-      videos: ``{camera: VideoMasklets}`` (step 1); masklet ids are unique across cameras.
-      tables: ``{camera: [MappingTable per frame]}`` (step 2).
-      config: the fusion options.
-      progress: show a progress bar.
+    Returns ``({camera: (voxels, ids, frames)}, {camera: (V,) observation counts})``.
     """
-    cfg = config or FusionConfig()
-    V = recon.num_voxels
-    cams = list(videos)
-    for c in cams:
-        if c not in tables or len(tables[c]) != sequence.num_frames:
-            raise ValueError(f"tables: need one MappingTable per frame for camera {c!r}")
-    class_of = {i: k for v in videos.values() for i, k in v.class_of.items()}
-    camera_of = {i: c for c, v in videos.items() for i in v.class_of}
-    # 3.1 observations: (voxel, masklet id at its pixel, frame) for every camera
     obs: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     observed: dict[str, np.ndarray] = {}
-    for c in cams:
+    for c in videos:
         vids, labs, tt = [], [], []
         for tab in tables[c]:
             vids.append(tab.voxel_ids)
@@ -213,18 +251,17 @@ def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: Fusion
             tt.append(np.full(len(tab.voxel_ids), tab.frame, np.int32))
         obs[c] = (np.concatenate(vids), np.concatenate(labs), np.concatenate(tt))
         observed[c] = np.bincount(obs[c][0], minlength=V)
-    # per video masklet: its voxels, mapped counts, reference frame
-    voxel_sets: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # id -> (voxels, mapped counts)
-    before: dict[int, int] = {}
-    ids_all = sorted(class_of)
-    it = ids_all
-    if progress:
-        from tqdm import tqdm
+    return obs, observed
 
-        it = tqdm(ids_all, desc="step 3 fusion", unit="masklet")
+
+def _mapped_voxels(obs: dict, V: int, num_frames: int) -> dict[int, tuple[np.ndarray, np.ndarray, int]]:
+    """Step 3.1 of Sec. 5.1 (masks to voxels): per video masklet, the voxels it was mapped to, how
+    often each, and its reference frame for step 3.2 (the frame where it maps the most voxels).
+
+    Returns ``{masklet id: (voxels, mapped counts, reference frame)}`` for the masklets mapped at least once.
+    """
     grouped = {}
-    for c in cams:
-        vids, labs, tt = obs[c]
+    for vids, labs, tt in obs.values():
         sel = labs > 0
         key = labs[sel].astype(np.int64) * max(V, 1) + vids[sel]
         uk, cnt = np.unique(key, return_counts=True)
@@ -233,14 +270,32 @@ def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: Fusion
         bounds = np.append(bounds, len(mid))
         ref_frames = {}
         if sel.any():
-            fk = labs[sel].astype(np.int64) * (sequence.num_frames + 1) + tt[sel]
+            fk = labs[sel].astype(np.int64) * (num_frames + 1) + tt[sel]
             ufk, fcnt = np.unique(fk, return_counts=True)
-            for m in np.unique(ufk // (sequence.num_frames + 1)):
-                s = ufk // (sequence.num_frames + 1) == m
-                ref_frames[int(m)] = int(ufk[s][np.argmax(fcnt[s])] % (sequence.num_frames + 1))
+            for m in np.unique(ufk // (num_frames + 1)):
+                s = ufk // (num_frames + 1) == m
+                ref_frames[int(m)] = int(ufk[s][np.argmax(fcnt[s])] % (num_frames + 1))
         for a, b in itertools.pairwise(bounds):
             m = int(mid[a])
             grouped[m] = (uk[a:b] % max(V, 1), cnt[a:b], ref_frames[m])
+    return grouped
+
+
+def _denoise(ids: list[int], grouped: dict, observed: dict, camera_of: dict, recon, cfg: FusionConfig,
+             progress: bool) -> tuple[dict[int, tuple[np.ndarray, np.ndarray]], dict[int, int]]:
+    """Step 3.2 of Sec. 5.1 (denoising): per video masklet, the voxels whose vote rate reaches
+    ``min_vote_rate`` (this kit's addition; 0 is the paper's rule alone), then the DBSCAN cluster of
+    their BEV positions, on its reference frame, with the highest mean vote rate.
+
+    Returns ``({masklet id: (voxels, mapped counts)}, {masklet id: voxels before the filter})``.
+    """
+    voxel_sets: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    before: dict[int, int] = {}
+    it = ids
+    if progress:
+        from tqdm import tqdm
+
+        it = tqdm(ids, desc="step 3 fusion", unit="masklet")
     for m in it:
         if m not in grouped:
             voxel_sets[m] = (np.zeros(0, np.int64), np.zeros(0, np.int64))
@@ -251,30 +306,46 @@ def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: Fusion
         rate = cnt / observed[camera_of[m]][vox]
         ok = rate >= cfg.min_vote_rate
         vox, cnt, rate = vox[ok], cnt[ok], rate[ok]
-        # 3.2 the main BEV cluster
         xy = recon.world_positions(vox, t_ref)[:, :2]
         main = select_main_cluster(xy, rate, eps=cfg.dbscan_eps, min_samples=cfg.dbscan_min_samples)
         voxel_sets[m] = (vox[main], cnt[main])
-    # 3.3 merge masklets of different cameras that overlap strongly
-    idx = {m: k for k, m in enumerate(ids_all)}
-    rows = np.concatenate([np.full(len(voxel_sets[m][0]), idx[m]) for m in ids_all]) if ids_all else np.zeros(0, int)
-    cols = np.concatenate([voxel_sets[m][0] for m in ids_all]) if ids_all else np.zeros(0, int)
-    uf = _UnionFind(len(ids_all))
-    if len(rows) and len(cams) > 1:
-        A = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(ids_all), V))
+    return voxel_sets, before
+
+
+def _merge_across_videos(ids: list[int], voxel_sets: dict, camera_of: dict, class_of: dict, V: int,
+                         num_cameras: int, merge_threshold: float) -> list[list[int]]:
+    """Step 3.3 of Sec. 5.1 (merging across videos): masklets of different cameras and the same
+    class whose voxel sets overlap by ``|A & B| / min(|A|, |B|) >= merge_threshold`` become one.
+
+    Returns the groups of video masklet ids, ordered by their smallest member (final ids 1, 2, ...).
+    """
+    idx = {m: k for k, m in enumerate(ids)}
+    rows = np.concatenate([np.full(len(voxel_sets[m][0]), idx[m]) for m in ids]) if ids else np.zeros(0, int)
+    cols = np.concatenate([voxel_sets[m][0] for m in ids]) if ids else np.zeros(0, int)
+    uf = _UnionFind(len(ids))
+    if len(rows) and num_cameras > 1:
+        A = csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(len(ids), V))
         inter = (A @ A.T).tocoo()
         size = np.asarray(A.sum(1)).ravel()
         for a, b, n in zip(inter.row, inter.col, inter.data):
-            ma, mb = ids_all[a], ids_all[b]
+            ma, mb = ids[a], ids[b]
             if (a < b and camera_of[ma] != camera_of[mb] and class_of[ma] == class_of[mb]
-                    and n / min(size[a], size[b]) >= cfg.merge_threshold):
+                    and n / min(size[a], size[b]) >= merge_threshold):
                 uf.union(a, b)
     groups: dict[int, list[int]] = {}
-    for m in ids_all:
+    for m in ids:
         groups.setdefault(uf.find(idx[m]), []).append(m)
-    fused_members = [groups[r] for r in sorted(groups)]
-    image_to_fused = {m: f + 1 for f, members in enumerate(fused_members) for m in members}
-    # merged vote rates, then one owner per voxel (highest rate)
+    return [groups[r] for r in sorted(groups)]
+
+
+def _voxel_owners(fused_members: list[list[int]], voxel_sets: dict, observed: dict, camera_of: dict,
+                  V: int) -> np.ndarray:
+    """Step 3.3 of Sec. 5.1 (merging across videos): a merged masklet's vote rate per voxel (its
+    mapped counts over its observations in the merged videos); a voxel claimed by several final
+    masklets goes to the one with the highest rate there (ties: the lowest id).
+
+    Returns (V,) int64, the final id owning each voxel, 0 for none.
+    """
     fid, fvox, frate = [], [], []
     for f, members in enumerate(fused_members, start=1):
         vs = np.concatenate([voxel_sets[m][0] for m in members])
@@ -293,14 +364,20 @@ def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: Fusion
         order = np.lexsort((fid_a, -frate_a, fvox_a))
         first = np.unique(fvox_a[order], return_index=True)[1]
         owner[fvox_a[order][first]] = fid_a[order][first]
-    nf = len(fused_members)
-    # 3.5 cross-modal IoU per image, averaged
-    lut = np.zeros(max(ids_all, default=0) + 1, np.int64)
-    for m, f in image_to_fused.items():
-        lut[m] = f
+    return owner
+
+
+def _cross_modal_scores(videos: dict, tables: dict, lut: np.ndarray, owner: np.ndarray, nf: int,
+                        num_frames: int) -> tuple[np.ndarray, list[set]]:
+    """Step 3.5 of Sec. 5.1 (score): per final masklet, the IoU of the voxels its image mask maps
+    with the visible part of its voxel masklet, averaged over the images where it is visible.
+
+    ``lut`` maps a video masklet id to its final id. Returns ``((nf + 1,) scores, per final id the
+    frames where it has pixels)``; index 0 is the background.
+    """
     iou_sum, iou_n = np.zeros(nf + 1), np.zeros(nf + 1)
     frames_img: list[set] = [set() for _ in range(nf + 1)]
-    for c in cams:
+    for c in videos:
         for tab in tables[c]:
             fl = lut[videos[c].labels[tab.frame].ravel()[tab.pixels]]
             ow = owner[tab.voxel_ids]
@@ -312,11 +389,16 @@ def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: Fusion
             vis[0] = False
             iou_sum[vis] += ab[vis] / union[vis]
             iou_n[vis] += 1
-        for t in range(sequence.num_frames):
+        for t in range(num_frames):
             for f in np.unique(lut[np.unique(videos[c].labels[t])]):
                 frames_img[int(f)].add(t)
-    score = np.divide(iou_sum, iou_n, out=np.zeros(nf + 1), where=iou_n > 0)
-    # 3.4 voxels to points
+    return np.divide(iou_sum, iou_n, out=np.zeros(nf + 1), where=iou_n > 0), frames_img
+
+
+def _point_labels(sequence, recon, owner: np.ndarray, nf: int) -> tuple[list[np.ndarray], list[set]]:
+    """Step 3.4 of Sec. 5.1 (voxels to points): each LiDAR point of each frame takes the final
+    masklet owning its voxel. Returns the (N,) int32 labels per frame and, per final id, the
+    frames where it has points."""
     point_labels, frames_pts = [], [set() for _ in range(nf + 1)]
     for t, fr in enumerate(sequence.frames):
         vox = recon.point_voxels[t] if len(recon.point_voxels[t]) == len(fr.points) else \
@@ -325,6 +407,44 @@ def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: Fusion
         point_labels.append(lab)
         for f in np.unique(lab):
             frames_pts[int(f)].add(t)
+    return point_labels, frames_pts
+
+
+def fuse_masklets(sequence, recon, videos: dict, tables: dict, *, config: FusionConfig | None = None,
+                  progress: bool = False) -> FusionResult:
+    """Steps 3.1-3.5 of the module docstring (paper Sec. 5.1, supp. B.1 "Step 3").
+
+    Arguments:
+      sequence: the sequence (its LiDAR points and boxes give the point labels).
+      recon: its ``Reconstruction4D`` (step 2).
+      videos: ``{camera: VideoMasklets}`` (step 1); masklet ids are unique across cameras.
+      tables: ``{camera: [MappingTable per frame]}`` (step 2).
+      config: the fusion options.
+      progress: show a progress bar.
+    """
+    cfg = config or FusionConfig()
+    V = recon.num_voxels
+    cams = list(videos)
+    for c in cams:
+        if c not in tables or len(tables[c]) != sequence.num_frames:
+            raise ValueError(f"tables: need one MappingTable per frame for camera {c!r}")
+    class_of = {i: k for v in videos.values() for i, k in v.class_of.items()}
+    camera_of = {i: c for c, v in videos.items() for i in v.class_of}
+    ids_all = sorted(class_of)
+    obs, observed = _observations(videos, tables, V)
+    grouped = _mapped_voxels(obs, V, sequence.num_frames)
+    voxel_sets, before = _denoise(ids_all, grouped, observed, camera_of, recon, cfg, progress)
+    fused_members = _merge_across_videos(ids_all, voxel_sets, camera_of, class_of, V, len(cams),
+                                         cfg.merge_threshold)
+    image_to_fused = {m: f + 1 for f, members in enumerate(fused_members) for m in members}
+    owner = _voxel_owners(fused_members, voxel_sets, observed, camera_of, V)
+    nf = len(fused_members)
+    lut = np.zeros(max(ids_all, default=0) + 1, np.int64)
+    for m, f in image_to_fused.items():
+        lut[m] = f
+    score, frames_img = _cross_modal_scores(videos, tables, lut, owner, nf, sequence.num_frames)
+    point_labels, frames_pts = _point_labels(sequence, recon, owner, nf)
+    # 3.5 volume, and a masklet is dynamic when most of its voxels lie on moving components
     volume = np.bincount(owner, minlength=nf + 1)
     dyn_comp = np.concatenate([[False], recon.dynamic])
     on_dyn = np.bincount(owner, weights=dyn_comp[recon.component].astype(np.float64), minlength=nf + 1)

@@ -8,7 +8,6 @@
     umpe            Unified Multi-modal Positional Encoding (Sec. 4.3, Eq. 1-5)
     frame           a frame's inputs, encoded features and one step's output
     prompts         typed prompt containers
-    prompt_fields   prompts rasterised into both modalities (the kit's addition)
     prompt_encoder  clicks, boxes and masks -> prompt tokens and dense embeddings
     mask_decoder    one two-way transformer over both modalities (Sec. 4.2)
     memory          memory encoder, object pointers, memory bank (Sec. 4.2)

@@ -1,5 +1,5 @@
 """Geometry shared by every part of sam4d-lite: SE(3) poses, camera projection and lifting,
-voxelization of LiDAR points and their clusters (DBSCAN).
+voxelization of LiDAR points.
 
 Conventions (docs/ARCHITECTURE.md): right-handed, z up, metres; the LiDAR frame is the ego
 frame; a pose is a 4x4 float64 matrix; ``camera_to_lidar`` maps camera coordinates (OpenCV:
@@ -25,14 +25,10 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
-from scipy.spatial import cKDTree
 
 __all__ = [
     "Voxels",
     "check_rigid",
-    "dbscan",
     "lift",
     "project",
     "relative_pose",
@@ -274,51 +270,3 @@ def voxelize(xyz, voxel_size: float, point_range) -> Voxels:
 
 
 # ---------------------------------------------------------------------------- clusters
-def dbscan(points: np.ndarray, *, eps: float, min_samples: int, weights: np.ndarray | None = None) -> np.ndarray:
-    """DBSCAN (Ester et al., 1996): (n,) cluster labels, -1 for noise.
-
-    A point is a core point when the weight of its ``eps``-neighbourhood (itself included) is at
-    least ``min_samples``; clusters are the connected components of core points, and a border
-    point joins the cluster of its lowest-index core neighbour. Clusters are numbered in order of
-    their lowest-index point, so the labels are deterministic.
-
-    Arguments:
-      points: (n, d) positions.
-      eps: neighbourhood radius.
-      min_samples: neighbourhood weight of a core point.
-      weights: (n,) weight of each point (a BEV cell standing for several voxels); default 1.
-    """
-    X = np.asarray(points, np.float64)
-    n = len(X)
-    if not eps > 0:
-        raise ValueError(f"eps must be > 0, got {eps!r}")
-    if min_samples < 1:
-        raise ValueError(f"min_samples must be >= 1, got {min_samples!r}")
-    if n == 0:
-        return np.zeros(0, np.int64)
-    w = np.ones(n) if weights is None else np.asarray(weights, np.float64)
-    pairs = cKDTree(X).query_pairs(eps, output_type="ndarray")
-    i, j = (pairs[:, 0], pairs[:, 1]) if len(pairs) else (np.zeros(0, np.int64), np.zeros(0, np.int64))
-    density = w + np.bincount(i, weights=w[j], minlength=n) + np.bincount(j, weights=w[i], minlength=n)
-    core = density >= min_samples
-    cc = core[i] & core[j]
-    graph = coo_matrix((np.ones(int(cc.sum())), (i[cc], j[cc])), shape=(n, n))
-    _, comp = connected_components(graph, directed=False)
-    labels = np.where(core, comp, -1)
-    # border points: the lowest-index core neighbour
-    ii, jj = np.concatenate([i, j]), np.concatenate([j, i])
-    b = ~core[ii] & core[jj]
-    if b.any():
-        order = np.lexsort((jj[b], ii[b]))
-        bi, bj = ii[b][order], jj[b][order]
-        first = np.unique(bi, return_index=True)[1]
-        labels[bi[first]] = labels[bj[first]]
-    # renumber by lowest-index member
-    out = np.full(n, -1, np.int64)
-    member = labels >= 0
-    if member.any():
-        comps, first = np.unique(labels[member], return_index=True)
-        rank = np.empty(len(comps), np.int64)
-        rank[np.argsort(first)] = np.arange(len(comps))
-        out[member] = rank[np.searchsorted(comps, labels[member])]
-    return out

@@ -26,7 +26,6 @@ import torch.utils.checkpoint
 from torch import nn
 
 from .common import MLP, LayerNorm2d
-from .prompt_fields import NUM_FIELDS
 from .sparse import sparse_gather_parent
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -97,26 +96,37 @@ class TwoWayTransformer(nn.Module):
         return tok, feat
 
 
+def _zero(layer: nn.Module) -> nn.Module:
+    nn.init.zeros_(layer.weight)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
 class ImageUpscaler(nn.Module):
-    """(B, h*w, D) tokens -> (B, L=4h*4w, D/8) per-pixel embeddings, with the stride-8/4 maps."""
+    """(B, h*w, D) tokens -> (B, L=4h*4w, D/8) per-pixel embeddings, with the stride-8/4 maps.
+
+    The stride-8/4 encoder maps enter through 1x1 projections (SAM2's ``conv_s1`` / ``conv_s0``)
+    that start at zero: a fresh upscaler is the tokens' own upsampling, so what the tokens carry
+    (the prompt's object, memory's "it is here") reaches every pixel from the first step, and the
+    high-resolution detail is learned on top. Added at full scale from the start, the encoder's maps
+    (several times the tokens' magnitude) drown the tokens in the normalisation and the masks stop
+    depending on them (docs/OPTIONS.md)."""
 
     def __init__(self, d_model: int):
         super().__init__()
         self.up1 = nn.ConvTranspose2d(d_model, d_model // 4, kernel_size=2, stride=2)
         self.norm1 = LayerNorm2d(d_model // 4)
         self.up2 = nn.ConvTranspose2d(d_model // 4, d_model // 8, kernel_size=2, stride=2)
-        self.field_proj = nn.Linear(NUM_FIELDS, d_model // 8)
+        self.skip8 = _zero(nn.Conv2d(d_model // 4, d_model // 4, 1))
+        self.skip4 = _zero(nn.Conv2d(d_model // 8, d_model // 8, 1))
 
-    def forward(self, tokens: torch.Tensor, frame: "FrameFeatures", fields: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
         feats = frame.image
         B, _, D = tokens.shape
         h, w = feats.s16.shape[-2:]
         x = tokens.transpose(1, 2).reshape(B, D, h, w)
-        x = F.gelu(self.norm1(self.up1(x) + feats.s8))
-        x = (self.up2(x) + feats.s4).flatten(2).transpose(1, 2)
-        if fields is not None:
-            x = x + self.field_proj(fields)
-        return F.gelu(x)
+        x = F.gelu(self.norm1(self.up1(x) + self.skip8(feats.s8)))
+        return F.gelu(self.up2(x) + self.skip4(feats.s4)).flatten(2).transpose(1, 2)
 
     @staticmethod
     def shape_masks(masks: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
@@ -126,7 +136,12 @@ class ImageUpscaler(nn.Module):
 
 class LidarUpscaler(nn.Module):
     """(B, V16, D) voxel tokens -> (B, N, D/8) per-point embeddings: each finer voxel takes its
-    parent's feature plus its own encoder feature (the sparse analogue of SAM2's upscaling)."""
+    parent's feature plus its own encoder feature (the sparse analogue of SAM2's upscaling).
+
+    Unlike the image's, the encoder features are added as they are: they are smaller than the
+    tokens (std 0.44 against 0.78 at stride 8 on the 0.2.0 checkpoint), so they do not drown them,
+    and they carry the geometry that separates an object's points from the ground in the same
+    voxel, which a model trained from scratch needs from its first steps."""
 
     def __init__(self, d_model: int):
         super().__init__()
@@ -134,9 +149,8 @@ class LidarUpscaler(nn.Module):
         self.norm1 = nn.LayerNorm(d_model // 4)
         self.up2 = nn.Linear(d_model // 4, d_model // 8)
         self.norm2 = nn.LayerNorm(d_model // 8)
-        self.field_proj = nn.Linear(NUM_FIELDS, d_model // 8)
 
-    def forward(self, tokens: torch.Tensor, frame: "FrameFeatures", fields: torch.Tensor | None = None) -> torch.Tensor:
+    def forward(self, tokens: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
         lid = frame.lidar
         parent8 = sparse_gather_parent(lid.s8, lid.s16)  # cached on the coordinate sets
         parent4 = sparse_gather_parent(lid.s4, lid.s8)
@@ -145,8 +159,7 @@ class LidarUpscaler(nn.Module):
         x = self.up2(x)[:, parent4] + lid.s4.feats  # (B, V4, D/8)
         x = F.gelu(self.norm2(x))
         idx = lid.point_to_s4.clamp(min=0)
-        x = x[:, idx] + lid.point_feats
-        return x if fields is None else x + self.field_proj(fields)
+        return x[:, idx] + lid.point_feats
 
     @staticmethod
     def shape_masks(masks: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
@@ -195,49 +208,24 @@ class MaskDecoder(nn.Module):
         # RetinaNet's prior init: masks start at p = 0.01 everywhere, so that the first steps of a
         # from-scratch training do not spend themselves pushing every logit down under the focal loss.
         self.mask_bias = nn.ParameterDict({m: nn.Parameter(torch.tensor(-4.6)) for m in self.modalities})
-        # Prompt-field priors (prompt_fields.py; our addition for from-scratch CPU training): a
-        # learned gain per field channel on the logits (a click starts out meaning "here"), and a
-        # prototype term, the similarity of each pixel/point embedding to the mean embedding under
-        # the positive fields (a click starts out meaning "things that look like this").
-        self.field_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor([3.0, -3.0, 1.0, 6.0])) for m in self.modalities})
-        self.proto_gain = nn.ParameterDict({m: nn.Parameter(torch.tensor(4.0)) for m in self.modalities})
         self.score_head = nn.ModuleDict({m: MLP(d_model, d_model, 1) for m in self.modalities})
         # Training: ``mask_logits`` keeps nothing for the backward pass and runs again during it
         # (activation checkpointing). Its per-point tensors are the decoder's largest: B objects x
         # N points x D/8 for every decoder pass of a clip (see ``TrainConfig.recompute_heads``).
         self.recompute_heads = False
 
-    def field_priors(self, m: str, emb: torch.Tensor, fields: torch.Tensor) -> torch.Tensor:
-        """(B, L) logit priors from the prompt fields: gains on the fields plus the gained cosine
-        similarity to the prototype under the positive (and box) fields; 0 where there is none."""
-        prior = fields @ self.field_gain[m]
-        w = fields[..., 0] + 0.5 * fields[..., 2] + fields[..., 3]  # (B, L): positive clicks, boxes, masks
-        has = w.sum(1) > 1e-3
-        centred = emb - emb.mean(1, keepdim=True)
-        # The unit vectors centred / |centred| enter only through sums over L and dot products, so
-        # they are never formed: over 12 objects x 55k points each (B, L, D/8) tensor kept for the
-        # backward pass is 21 MB, and a training step decodes ~6 times.
-        inv = 1.0 / centred.norm(dim=-1).clamp(min=1e-6)  # (B, L)
-        proto = torch.einsum("bl,bld->bd", w * inv, centred) / w.sum(1, keepdim=True).clamp(min=1e-6)
-        proto = proto / proto.norm(dim=-1, keepdim=True).clamp(min=1e-6)
-        sim = torch.einsum("bld,bd->bl", centred, proto) * inv  # (B, L) in [-1, 1]
-        return prior + self.proto_gain[m] * sim * has[:, None].float()
-
-    def mask_logits(self, m: str, tokens: torch.Tensor, mask_tok: torch.Tensor, frame: "FrameFeatures", sel: slice,
-                    fields: torch.Tensor | None) -> torch.Tensor:
+    def mask_logits(self, m: str, tokens: torch.Tensor, mask_tok: torch.Tensor, frame: "FrameFeatures",
+                    sel: slice) -> torch.Tensor:
         """(B, K, L) logits of modality m: its tokens upscaled to every pixel / point, dotted with
-        each mask token's hypernetwork output, plus the prompt-field priors."""
-        emb = self.upscale[m](tokens, frame, fields)  # (B, L, D/8)
+        each mask token's hypernetwork output."""
+        emb = self.upscale[m](tokens, frame)  # (B, L, D/8)
         # Only the returned candidates' hypernetworks run: the others' (B, L) logits would be dropped.
         hyper = torch.stack([self.hyper[m][i](mask_tok[:, i]) for i in range(self.num_mask_tokens)[sel]], dim=1)
-        logits = hyper @ emb.transpose(1, 2) + self.mask_bias[m]
-        if fields is not None:
-            logits = logits + self.field_priors(m, emb, fields)[:, None]
-        return logits
+        return hyper @ emb.transpose(1, 2) + self.mask_bias[m]
 
     def forward(self, tokens: dict[str, torch.Tensor], pos: dict[str, torch.Tensor],
                 dense: dict[str, torch.Tensor], sparse: torch.Tensor, frame: "FrameFeatures",
-                multimask: bool, fields: dict[str, torch.Tensor] | None = None) -> DecoderOutput:
+                multimask: bool) -> DecoderOutput:
         B = sparse.shape[0]
         mods = [m for m in self.modalities if m in tokens]
         lengths = [tokens[m].shape[1] for m in mods]
@@ -252,12 +240,11 @@ class MaskDecoder(nn.Module):
         sel = slice(1, None) if multimask else slice(0, 1)
         masks, ious, scores = {}, {}, {}
         for m, part in zip(mods, feat.split(lengths, dim=1)):
-            f = None if fields is None else fields[m]
             if self.recompute_heads and torch.is_grad_enabled():
-                logits = torch.utils.checkpoint.checkpoint(self.mask_logits, m, part, mask_tok, frame, sel, f,
+                logits = torch.utils.checkpoint.checkpoint(self.mask_logits, m, part, mask_tok, frame, sel,
                                                            use_reentrant=False)
             else:
-                logits = self.mask_logits(m, part, mask_tok, frame, sel, f)
+                logits = self.mask_logits(m, part, mask_tok, frame, sel)
             masks[m] = self.upscale[m].shape_masks(logits, frame)
             ious[m] = self.iou_head[m](iou_tok)[:, sel]
             scores[m] = self.score_head[m](tok[:, self.modalities.index(m)]).squeeze(-1)

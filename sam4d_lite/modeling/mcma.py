@@ -49,7 +49,8 @@ if TYPE_CHECKING:  # pragma: no cover
     from .memory import MemoryEntry
     from .umpe import UMPE
 
-__all__ = ["MCMA", "Attention", "MemoryTokens", "ModalityBlock", "align_memory", "encode_memory_positions"]
+__all__ = ["MCMA", "Attention", "MemoryTokens", "ModalityBlock", "align_memory", "encode_memory_positions",
+           "interleave_heads"]
 
 
 def align_memory(xyz: Tensor, T_t_from_src, use_ego_motion: bool) -> Tensor:
@@ -181,6 +182,17 @@ class Attention(nn.Module):
         return self.out_proj(out.transpose(1, 2).flatten(2))
 
 
+def interleave_heads(pos: Tensor, num_heads: int) -> Tensor:
+    """Positions (..., D) with channel c moved to head c mod H (of H contiguous head slices).
+
+    UMPE lays its channels out axis by axis and frequency by frequency, so cut into H contiguous
+    slices each head of an attention that adds positions after its projections would see one
+    axis, or one band: every token of an image row then matches a query equally well, and a
+    token's attention on its own place from positions alone stays under 1/16. Interleaved, every
+    head sees both axes and every band (own place: 39% instead of 7% at gain 3)."""
+    return pos.unflatten(-1, (-1, num_heads)).transpose(-1, -2).flatten(-2)
+
+
 class ModalityBlock(nn.Module):
     """One MCMA layer's weights for one modality: self-attn, cross-modal attn, memory attn, FFN.
 
@@ -202,6 +214,11 @@ class ModalityBlock(nn.Module):
             self.cross_attn = Attention(d_model=d_model, num_heads=num_heads)
         self.norm_mem = nn.LayerNorm(d_model)
         self.mem_attn = Attention(d_model=d_model, num_heads=num_heads, kv_dim=mem_dim)
+        # A learned gain g on both positions (q = W_q x + g P_t, k = W_k M + g Phi): the product
+        # P_t . Phi scales by g^2. With the heads' channels interleaved (``interleave_heads``), a
+        # token's attention on its own stored place from positions alone is 3% over 256 image
+        # tokens at g = 1, 22% at 2 and 39% at the initial 3 (56% within one token).
+        self.pos_gain = nn.Parameter(torch.tensor(3.0))
         self.no_mem_embed = nn.Parameter(torch.randn(d_model) * 0.02)
         self.norm_ffn = nn.LayerNorm(d_model)
         self.ffn = nn.Sequential(nn.Linear(d_model, ffn_dim), nn.ReLU(), nn.Linear(ffn_dim, d_model))
@@ -224,7 +241,7 @@ class ModalityBlock(nn.Module):
         frame so that a token finds what was stored at its own place; with both positions
         outside the projections the term P_t . Phi(T x') matches places from the first step
         instead of being learned through W_q (SAM2 rotates queries and keys alike with RoPE for
-        the same reason)."""
+        the same reason). Both positions are scaled by the learned ``pos_gain``."""
         if memory is None:
             return x + self.no_mem_embed
         has = memory.has_memory()
@@ -232,8 +249,10 @@ class ModalityBlock(nn.Module):
         if mask is not None:
             # All-masked rows would give NaN; let them attend to anything and discard the result.
             mask = mask & has[:, None]
+        H = self.mem_attn.num_heads
         upd = self.mem_attn(
-            self.norm_mem(x), memory.feats, memory.feats, q_pos=pos, k_pos=memory.pos, key_padding_mask=mask
+            self.norm_mem(x), memory.feats, memory.feats, q_pos=self.pos_gain * interleave_heads(pos, H),
+            k_pos=self.pos_gain * interleave_heads(memory.pos, H), key_padding_mask=mask,
         )
         return x + torch.where(has[:, None, None], upd, self.no_mem_embed)
 

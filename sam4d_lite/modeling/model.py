@@ -22,7 +22,6 @@ from dataclasses import asdict, dataclass, replace
 import numpy as np
 import torch
 import torch.nn.functional as F
-import torch.utils.checkpoint
 from torch import nn
 
 from . import geometry
@@ -60,11 +59,6 @@ class SAM4DConfig:
     max_unprompted: int = 4
     max_prompted: int = 2
     use_ego_motion: bool = True
-    # Our addition, not the paper's: clicks, boxes and masks also rasterised into both modalities
-    # as per-pixel / per-point fields (prompt_fields.py). Trained from scratch on a CPU, the decoder
-    # does not learn to find a prompt's object from SAM's sparse tokens and stride-16 dense
-    # embedding alone within the budget (docs/OPTIONS.md); tracked frames have no prompt and use none.
-    prompt_fields: bool = True
 
     def __post_init__(self):
         self.modalities = tuple(self.modalities)
@@ -114,7 +108,7 @@ class SAM4DLite(nn.Module):
         self.mcma = MCMA(d_model=D, num_layers=cfg.mcma_layers, num_heads=cfg.num_heads, mem_dim=cfg.mem_dim,
                          ffn_dim=2 * D, modalities=mods, num_time_slots=cfg.max_unprompted + 1,
                          use_ego_motion=cfg.use_ego_motion)
-        self.prompt_encoder = PromptEncoder(d_model=D, umpe=self.umpe, modalities=mods, use_fields=cfg.prompt_fields)
+        self.prompt_encoder = PromptEncoder(d_model=D, umpe=self.umpe, modalities=mods)
         self.mask_decoder = MaskDecoder(d_model=D, modalities=mods, num_multimask=cfg.num_multimask,
                                         depth=cfg.decoder_depth, num_heads=cfg.num_heads, mlp_dim=4 * D)
         self.memory_encoder = MemoryEncoder(d_model=D, mem_dim=cfg.mem_dim, modalities=mods)
@@ -127,22 +121,12 @@ class SAM4DLite(nn.Module):
         return next(self.parameters()).device
 
     # ------------------------------------------------------------------------------ encoders
-    def encode_frame(self, frame: FrameInput, recompute: bool = False, image_size: int | None = None) -> FrameFeatures:
+    def encode_frame(self, frame: FrameInput, image_size: int | None = None) -> FrameFeatures:
         """Run the encoders of every modality once and compute the frame's UMPE positions.
 
         ``image_size``: the side S of the model image (default: the config's ``image_size``); every
-        later step reads it from the frame (``FrameFeatures.camera.image_size``).
-
-        ``recompute`` (training): the encoders keep no activations for the backward pass and run
-        again during it (activation checkpointing): a clip's frames are all alive until its loss is
-        backpropagated. Measured on the lite recipe's stage 2 it saves ~10% of peak memory for ~12%
-        more time per step (the encoders' activations are not most of a step's memory)."""
+        later step reads it from the frame (``FrameFeatures.camera.image_size``)."""
         dev, cfg = self.device, self.config
-
-        def run(encoder, x):
-            if recompute and torch.is_grad_enabled():
-                return torch.utils.checkpoint.checkpoint(encoder, x, use_reentrant=False)
-            return encoder(x)
 
         L = torch.as_tensor(geometry.check_rigid(frame.lidar_to_world, "lidar_to_world"), dtype=torch.float64)
         points = torch.as_tensor(np.asarray(frame.points), dtype=torch.float32, device=dev)
@@ -162,7 +146,7 @@ class SAM4DLite(nn.Module):
             c2l = torch.as_tensor(geometry.check_rigid(frame.camera_to_lidar, "camera_to_lidar"), dtype=torch.float32)
             K = scale_intrinsics(torch.as_tensor(np.asarray(frame.K), dtype=torch.float32), S / W, S / H)
             camera = CameraGeometry(frame.camera_name, K.to(dev), c2l.to(dev), S, (H, W))
-            image_feats = run(self.image_encoder, normalize_image(frame.image, S).to(dev))
+            image_feats = self.image_encoder(normalize_image(frame.image, S).to(dev))
             guide = np.asarray(frame.image)
             h, w = image_feats.s16.shape[-2:]
             pos["img"], uv_norm, xyz_bins, weights = self.umpe.encode_image_tokens(
@@ -172,7 +156,7 @@ class SAM4DLite(nn.Module):
             tokens["img"] = image_feats.s16.flatten(2).transpose(1, 2)
             geo["img"] = TokenGeometry(xyz=xyz_bins, uv_norm=uv_norm, weights=weights)
         if "pts" in self.modalities:
-            lidar_feats = run(self.lidar_encoder, points)
+            lidar_feats = self.lidar_encoder(points)
             xyz = lidar_feats.s16.centres()
             tokens["pts"] = lidar_feats.s16.feats[None]
             pos["pts"] = self.umpe.encode_pts(xyz)[None]
@@ -217,8 +201,8 @@ class SAM4DLite(nn.Module):
                multimask: bool = False) -> TrackOutput:
         """Prompt encoding and mask decoding of B objects on conditioned tokens (``condition``)."""
         B = len(prompts)
-        sparse, dense, fields = self.prompt_encoder(prompts, frame)
-        dec = self.mask_decoder(cond, frame.pos, dense, sparse, frame, multimask=multimask, fields=fields)
+        sparse, dense = self.prompt_encoder(prompts, frame)
+        dec = self.mask_decoder(cond, frame.pos, dense, sparse, frame, multimask=multimask)
         masks, all_masks, best, tok = {}, {}, {}, {}
         ar = torch.arange(B, device=sparse.device)
         for m in self.modalities:

@@ -28,7 +28,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from .common import LayerNorm2d
-from .prompt_fields import NUM_FIELDS, pool_fields_to_tokens, prompt_fields
 from .prompts import LABEL_PAD, ObjectPrompt
 from .sparse import SparseConv3d, SparseTensor, pool_to_voxels
 from .umpe import UMPE
@@ -38,15 +37,21 @@ if TYPE_CHECKING:  # pragma: no cover
 
 
 class ImageMaskDownsampler(nn.Module):
-    """(B, S, S) mask (any resolution, resized to S) -> (B, (S/16)^2, D) tokens, by four stride-2 convolutions."""
+    """(B, S, S) mask (any resolution, resized to S) -> (B, (S/16)^2, D) tokens, by four stride-2
+    convolutions.
+
+    No bias and no normalisation: an empty mask gives exactly zero, so what the embedding carries is
+    the mask alone. With SAM's LayerNorm after each convolution an empty region still maps to a
+    large constant vector (the normalised bias), and a small object changed its token by a fifth of
+    that: too little contrast for a decoder trained from scratch to find it (docs/OPTIONS.md)."""
 
     def __init__(self, *, out_dim: int, hidden: tuple[int, ...] = (4, 8, 16, 32)):
         super().__init__()
         layers, c_in = [], 1
         for c in hidden:
-            layers += [nn.Conv2d(c_in, c, kernel_size=2, stride=2), LayerNorm2d(c), nn.GELU()]
+            layers += [_he(nn.Conv2d(c_in, c, kernel_size=2, stride=2, bias=False)), nn.GELU()]
             c_in = c
-        layers.append(nn.Conv2d(c_in, out_dim, kernel_size=1))
+        layers.append(_he(nn.Conv2d(c_in, out_dim, kernel_size=1, bias=False)))
         self.net = nn.Sequential(*layers)
 
     def forward(self, mask: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
@@ -60,14 +65,14 @@ class ImageMaskDownsampler(nn.Module):
 
 class LidarMaskDownsampler(nn.Module):
     """(B, N) per-point mask -> (B, V16, D) tokens: pooled to stride-4 voxels, then two strided
-    sparse convolutions down to the stride-16 voxels of the LiDAR encoder."""
+    sparse convolutions down to the stride-16 voxels of the LiDAR encoder (no bias, no
+    normalisation: an empty mask gives zero, as in ``ImageMaskDownsampler``)."""
 
     def __init__(self, *, out_dim: int, hidden: tuple[int, int] = (8, 16)):
         super().__init__()
-        self.conv1 = SparseConv3d(1, hidden[0], kernel_size=2, stride=2)
-        self.conv2 = SparseConv3d(hidden[0], hidden[1], kernel_size=2, stride=2)
-        self.norm1, self.norm2 = nn.LayerNorm(hidden[0]), nn.LayerNorm(hidden[1])
-        self.proj = nn.Linear(hidden[1], out_dim)
+        self.conv1 = SparseConv3d(1, hidden[0], kernel_size=2, stride=2, bias=False)
+        self.conv2 = SparseConv3d(hidden[0], hidden[1], kernel_size=2, stride=2, bias=False)
+        self.proj = _he(nn.Linear(hidden[1], out_dim, bias=False))
 
     def forward(self, mask: torch.Tensor, frame: "FrameFeatures") -> torch.Tensor:
         lid = frame.lidar
@@ -76,11 +81,17 @@ class LidarMaskDownsampler(nn.Module):
         pooled = pool_to_voxels(mask[:, valid].float().T.contiguous(), lid.point_to_s4[valid], lid.s4.coords.shape[0])
         x = lid.s4.replace(pooled.unsqueeze(-1))
         x = self.conv1(x)
-        x = x.replace(F.gelu(self.norm1(x.feats)))
+        x = x.replace(F.gelu(x.feats))
         x = self.conv2(x)
         check_same_coords(x, lid.s16, "LidarMaskDownsampler")
-        out = self.proj(F.gelu(self.norm2(x.feats)))  # (V16, B, D)
+        out = self.proj(F.gelu(x.feats))  # (V16, B, D)
         return out.transpose(0, 1)
+
+
+def _he(layer: nn.Module) -> nn.Module:
+    """He initialisation: the mask's magnitude survives the layers (there is no norm to restore it)."""
+    nn.init.kaiming_normal_(layer.weight, nonlinearity="relu")
+    return layer
 
 
 def check_same_coords(a: SparseTensor, b: SparseTensor, where: str) -> None:
@@ -105,14 +116,12 @@ class PromptEncoder(nn.Module):
       umpe: the model's UMPE module (shared with the features, so prompts and features live in one
         positional space).
       modalities: the modalities this model handles, e.g. ("img", "pts").
-      use_fields: also rasterise clicks and boxes into both modalities (``prompt_fields.py``).
     """
 
     num_labels = 4  # negative, positive, box corner A, box corner B
 
-    def __init__(self, *, d_model: int, umpe: UMPE, modalities: tuple[str, ...], use_fields: bool = True):
+    def __init__(self, *, d_model: int, umpe: UMPE, modalities: tuple[str, ...]):
         super().__init__()
-        self.use_fields = use_fields
         self.d_model = d_model
         self.modalities = tuple(modalities)
         self.umpe = umpe
@@ -123,9 +132,6 @@ class PromptEncoder(nn.Module):
         self.no_mask = nn.ParameterDict({m: nn.Parameter(torch.zeros(d_model)) for m in modalities})
         downsamplers = {"img": lambda: ImageMaskDownsampler(out_dim=d_model), "pts": lambda: LidarMaskDownsampler(out_dim=d_model)}
         self.mask_downsample = nn.ModuleDict({m: downsamplers[m]() for m in modalities})
-        # Prompt fields (prompt_fields.py, our addition) pooled onto the tokens, as a dense prompt.
-        if use_fields:
-            self.field_proj = nn.ModuleDict({m: nn.Linear(NUM_FIELDS, d_model) for m in modalities})
         # Box corners -> click coordinates: image corners are pixels already; LiDAR BEV corners get a height.
         self.box_lifters = {"img": lambda frame: None,
                             "pts": lambda frame: (lambda box: lidar_box_corners(box, frame.points))}
@@ -178,15 +184,8 @@ class PromptEncoder(nn.Module):
         return out
 
     def forward(self, prompts: list[ObjectPrompt | None], frame: "FrameFeatures"):
-        """Sparse tokens (B, P, D), dense embeddings per modality (B, T_m, D) and the prompt
-        fields per modality (B, L_m, 3), None when ``use_fields`` is off."""
-        sparse, dense = self.encode_sparse(prompts, frame), self.encode_dense(prompts, frame)
-        fields = None
-        if self.use_fields:
-            fields = prompt_fields(prompts, frame, self.modalities)
-            pooled = pool_fields_to_tokens(fields, frame)
-            dense = {m: dense[m] + self.field_proj[m](pooled[m]) for m in dense}
-        return sparse, dense, fields
+        """Sparse tokens (B, P, D) and dense embeddings per modality (B, T_m, D)."""
+        return self.encode_sparse(prompts, frame), self.encode_dense(prompts, frame)
 
 
 __all__ = ["PromptEncoder", "LABEL_PAD", "lidar_box_corners", "LayerNorm2d"]
