@@ -206,8 +206,10 @@ nb.print_table([{f"{len(us)} static pixels of frame {T_LAST}": "where they are",
                  "same thing in frame 0 %": 100 * same_thing_at_frame0(src)}], fmt=".1f")
 
 # %% Memory attention, opened up. Eq. 9 is scaled dot-product attention: the query of a current token
-# is W_q x + P_t (its UMPE added after the projection), the key of a memory token W_k M + Phi(T x')
-# + a temporal encoding, the value W_v M. `ModalityBlock.attend_memory` calls `Attention` with those
+# is W_q x + g P_t (its UMPE, times a learned gain g, added after the projection), the key of a memory
+# token W_k M + g (Phi(T x') + a temporal encoding), the value W_v M. The positions' channels are
+# interleaved across the heads first (`mcma.interleave_heads`): UMPE lays them out axis by axis, and
+# a head that saw only the x axis would match every token of a column equally. `ModalityBlock.attend_memory` calls `Attention` with those
 # pieces; a forward pre-hook on each layer's `mem_attn` receives them, and we recompute the weights
 # softmax(q k^T / sqrt(d)) per head from the module's own projections (and check them against the
 # module's output). Then: of the attention of the current tokens *on the car*, how much lands on the
