@@ -497,8 +497,8 @@ VARIANT_CHECKPOINTS = {  # the ablation models --all takes, shipped next to the 
 HOW_TO_TRAIN = {  # the section's note when an ablation model is missing
     "camera-only": "train --init the shipped model --variant camera-only",
     "lidar-only": "train --init the shipped model --variant lidar-only",
-    "nuscenes": "train --init the shipped model --split train-nuscenes",
-    "low-res": "train --init the shipped model --image-size 192 --voxel-size 0.35",
+    "nuscenes": "train --init the shipped model --set split=train-nuscenes",
+    "low-res": "train --init the shipped model --set image_size=192 --set voxel_size=0.35",
 }
 
 
@@ -508,7 +508,10 @@ def _variant_path(key: str) -> Path | None:
 
 
 def _missing(key: str, name: str | None = None) -> str:
-    return f"{name or key}: no checkpoint at {VARIANT_CHECKPOINTS[key]} ({HOW_TO_TRAIN[key]})"
+    path = Path(VARIANT_CHECKPOINTS[key])
+    root = Path(__file__).resolve().parent.parent
+    shown = path.relative_to(root) if path.is_absolute() and path.is_relative_to(root) else path
+    return f"{name or key}: no checkpoint at {shown} ({HOW_TO_TRAIN[key]})"
 
 
 def _with_extras(pred, extras: Extras):
