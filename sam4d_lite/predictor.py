@@ -45,6 +45,9 @@ from .modeling.model import SAM4DLite, mask_to_logits
 from .modeling.prompts import ModalityPrompt, ObjectPrompt, check_modality
 
 DEFAULT_CHECKPOINT = Path(__file__).parent / "checkpoints" / "sam4d_lite.pt"
+# Tracked frames this far behind the newest keep their logits as int8 (``FrameResult.compact``):
+# past the memory bank's window nothing reads them but a later query of that frame.
+RESULT_WINDOW = 16
 
 
 @dataclass
@@ -55,6 +58,16 @@ class FrameResult:
     logits: dict[str, torch.Tensor]
     object_score: dict[str, float]
     is_prompted: bool
+
+    def compact(self) -> None:
+        """The logits as int8, each rounded away from zero and clamped to +-20: the stored mask (the
+        sign of every stride-4 cell and point) is kept, in half the float16 size; a later query
+        upsamples the rounded image logits, so its boundary pixels may differ. A 1,000-frame sequence then holds ~60 KB a frame
+        per object instead of ~120 KB (``bench/long_sequence.py``)."""
+        for m, lg in self.logits.items():
+            if lg.dtype != torch.int8:
+                x = lg.float()
+                self.logits[m] = (torch.sign(x) * x.abs().round().clamp(1, 20)).to(torch.int8)
 
 
 @dataclass
@@ -334,6 +347,9 @@ class SAM4DPredictor:
         for b, (obj, entry) in enumerate(zip(objs, self.model.encode_memory(frame, out, is_prompted=False))):
             obj.bank.add(entry)
             obj.results[t] = _result(out, b, is_prompted=False)
+            old = obj.results.get(t + RESULT_WINDOW if reverse else t - RESULT_WINDOW)
+            if old is not None and not old.is_prompted:
+                old.compact()
 
     # ------------------------------------------------------------------------------ outputs
     def _frame_outputs(self, state: InferenceState, frame_idx: int):

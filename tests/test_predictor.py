@@ -378,3 +378,33 @@ def test_returned_masks_share_no_point_and_memory_non_overlap_constrains_what_is
     assert shared["off"][0] > 0
     with pytest.raises(ValueError, match="non_overlap"):
         SAM4DPredictor(SAM4DLite(tiny_config()), non_overlap="sometimes")
+
+
+def test_old_results_are_compacted_with_their_masks_kept(seq, monkeypatch):
+    """Tracked frames more than ``RESULT_WINDOW`` behind the newest keep int8 logits whose sign (the
+    stored mask: stride-4 image cells, LiDAR points) is the float16 one's; prompted frames and the
+    recent window stay float16."""
+    from sam4d_lite import predictor as P
+
+    x = torch.tensor([-30.0, -2.6, -0.2, 0.0, 0.3, 1.5, 40.0], dtype=torch.float16)
+    r = P.FrameResult(logits={"pts": x.clone()}, object_score={"pts": 1.0}, is_prompted=False)
+    r.compact()
+    assert r.logits["pts"].dtype == torch.int8 and r.logits["pts"].tolist() == [-20, -3, -1, 0, 1, 2, 20]
+    monkeypatch.setattr(P, "RESULT_WINDOW", 2)
+    torch.manual_seed(0)
+    pred = SAM4DPredictor(SAM4DLite(tiny_config()))
+    state = pred.init_state(seq)
+    inst = seq.frames[0].instance_maps["FRONT"]
+    oid = int(np.unique(inst[inst > 0])[0])
+    pred.add_new_mask(state, 0, oid, inst == oid)
+    signs, res = {}, state.objects[oid].results
+    for t, _, out in pred.propagate_in_video(state):
+        signs[t] = {m: res[t].logits[m].float() > 0 for m in res[t].logits}  # as stored when returned
+    last = seq.num_frames - 1
+    assert res[0].logits["img"].dtype == torch.float16, "the prompted frame stays float16"
+    for t in range(1, seq.num_frames):
+        want = torch.int8 if t <= last - 2 else torch.float16
+        assert all(v.dtype == want for v in res[t].logits.values()), t
+    for t in range(seq.num_frames):  # every stored mask (stride-4 image cells, LiDAR points) is kept
+        for m, lg in res[t].logits.items():
+            assert torch.equal(lg.float() > 0, signs[t][m]), (t, m)
