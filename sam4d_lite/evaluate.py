@@ -901,10 +901,6 @@ def evaluate(args) -> dict:
     predictor = _predictor(args, args.checkpoint, args.variant)
     seqs = [(s, select_objects(s, CAMERA, MIN_PIXELS, MIN_POINTS, args.max_objects)) for s in seqs_raw]
     n_obj = sum(len(o) for _, o in seqs)
-    if args.variant in ("camera-only",) and predictor.modalities != ("img",):
-        raise ValueError("--variant camera-only needs a camera-only checkpoint (train with --variant camera-only)")
-    if args.variant in ("lidar-only",) and predictor.modalities != ("pts",):
-        raise ValueError("--variant lidar-only needs a LiDAR-only checkpoint (train with --variant lidar-only)")
     kinds = args.prompts or (("1-click", "3-click", "box") if args.protocol == "cross-modal" else PROMPTS)
     if args.protocol == "cross-modal":
         rows = run_cross_modal(predictor, seqs, CAMERA, kinds, progress=True)

@@ -15,19 +15,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from data_synth import SceneConfig, generate_sequence, save_sequence
 from sam4d_lite.checkpoint import load_checkpoint
 
 STEPS = 6  # per stage of the tiny recipe, a checkpoint every 2
 ROOT = Path(__file__).resolve().parents[1]
-
-
-@pytest.fixture(scope="module")
-def seq_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("kill_data") / "seq"
-    save_sequence(generate_sequence(SceneConfig(seed=1000, num_frames=5, image_width=96, image_height=64,
-                                                lidar_columns=256)), d)
-    return d
 
 
 def _command(seq_dir, out, resume=False):
@@ -53,7 +44,8 @@ def _weights(out) -> dict:
 
 def _log(out, stage) -> list[list[str]]:
     """The training log without its timing column (seconds differ between runs)."""
-    rows = list(csv.reader(open(Path(out) / stage / "train_log.csv")))
+    with open(Path(out) / stage / "train_log.csv", newline="") as f:
+        rows = list(csv.reader(f))
     drop = rows[0].index("sec_per_step")
     return [[v for i, v in enumerate(r) if i != drop] for r in rows]
 

@@ -11,18 +11,9 @@ import numpy as np
 import pytest
 import torch
 
-from data_synth import SceneConfig, generate_sequence, save_sequence
 from sam4d_lite import train as T
 from sam4d_lite.data import ClipDataset
 from sam4d_lite.modeling.model import SAM4DLite
-
-
-@pytest.fixture(scope="module")
-def seq_dir(tmp_path_factory):
-    d = tmp_path_factory.mktemp("train_data") / "seq"
-    save_sequence(generate_sequence(SceneConfig(seed=1000, num_frames=5, image_width=96, image_height=64,
-                                                lidar_columns=256)), d)
-    return d
 
 
 def tiny_train_config(**kw):
